@@ -1,0 +1,71 @@
+"""The ``p2v`` command.
+
+Each subcommand lives beside the code it drives and exposes ``register(subparsers)``,
+which adds its parser and sets ``func`` to a callable taking the parsed arguments.
+Heavy imports (torch, open3d, pycolmap) stay inside those callables so that ``p2v --help``
+is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (module, description) in the order `p2v --help` lists them.
+COMMANDS = [
+    "p2v.synth.command",  # render
+    "p2v.data.command",  # voxelize
+    "p2v.commands.train",  # train
+    "p2v.commands.evaluate",  # eval
+    "p2v.commands.reconstruct",  # reconstruct
+    "calib.command",  # poses
+    "p2v.commands.compare",  # compare
+    "p2v.commands.demo",  # demo
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="p2v", description="3D object reconstruction from one or more images (Pix2Vox++ and LSM-Ctx-Fusion).")
+    parser.add_argument("--debug", action="store_true", help="show the full traceback on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as e:
+            if e.name == name:  # that command is not built yet
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    from p2v.errors import P2VError
+
+    try:
+        result = args.func(args)
+    except P2VError as e:
+        if args.debug:
+            raise
+        print(f"p2v {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"p2v {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (OSError, ValueError, RuntimeError) as e:
+        if args.debug:
+            raise
+        print(f"p2v {args.command}: error: {e} (run with --debug for the traceback)", file=sys.stderr)
+        return 1
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
