@@ -1,0 +1,388 @@
+"""Writing reconstructions: meshes, voxel files, pictures (all writes atomic, p2v.io).
+
+Everything here works in the **object frame** of docs/conventions.md: a probability grid
+``prob[x, y, z]`` sits where its :class:`~p2v.grid.GridPlacement` puts it, voxel ``i`` at
+``translate + (i + 0.5) · scale / R``. Meshes come from marching cubes on the probabilities
+at the IoU threshold (0.3 by default), so the surface written is the one the metrics score.
+:func:`transform_mesh` moves a result into another frame (e.g. a COLMAP reconstruction's).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from p2v.errors import P2VError
+from p2v.grid import GridPlacement
+from p2v.io import atomic_open, atomic_path
+
+log = logging.getLogger(__name__)
+
+MESH_FORMATS = (".obj", ".ply", ".glb")
+DEFAULT_LEVEL = 0.3
+DEFAULT_VIEWS: tuple[tuple[float, float], ...] = ((30.0, 25.0), (120.0, 25.0), (210.0, 25.0), (300.0, 25.0))
+"""(azimuth, elevation) in degrees, R2N2's camera placement (docs/conventions.md)."""
+
+
+def _volume_numpy(prob, name: str = "prob") -> np.ndarray:
+    try:
+        import torch
+
+        if isinstance(prob, torch.Tensor):
+            prob = prob.detach().cpu().float().numpy()
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    v = np.asarray(prob)
+    if v.ndim != 3 or len(set(v.shape)) != 1:
+        raise ValueError(f"{name} must be a cubic (R, R, R) grid, got shape {v.shape}")
+    return v.astype(np.float32, copy=False)
+
+
+def _check_placement(v: np.ndarray, placement: GridPlacement) -> None:
+    if placement.resolution != v.shape[0]:
+        raise ValueError(f"placement resolution {placement.resolution} != grid size {v.shape[0]}")
+
+
+# --------------------------------------------------------------------------- meshes
+
+
+def volume_to_mesh(prob, placement: GridPlacement, level: float = DEFAULT_LEVEL):
+    """Marching-cubes surface of ``prob (R, R, R)`` at ``level`` as a ``trimesh.Trimesh`` in the object frame.
+
+    The grid is padded by one empty voxel so that the surface is closed even where the
+    shape touches the border. A marching-cubes vertex at continuous index ``i`` (voxel
+    centres at integers) goes to ``translate + (i + 0.5) · scale / R``. Faces are wound
+    counter-clockwise seen from outside (positive volume, outward normals). When no voxel
+    exceeds ``level`` the result is an empty mesh and a warning is logged.
+    """
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    v = _volume_numpy(prob)
+    _check_placement(v, placement)
+    vmax = float(v.max()) if v.size else 0.0
+    if vmax <= level:
+        log.warning("the reconstruction is empty: no voxel probability exceeds %.3g (max %.3g); writing an empty mesh", level, vmax)
+        return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
+    verts, faces, _, _ = marching_cubes(np.pad(v, 1, mode="constant", constant_values=0.0), level=level)
+    world = placement.index_to_world(verts.astype(np.float64) - 1.0)
+    # skimage winds triangles so that their right-hand normals point into the solid
+    # (high values); reverse them for outward normals.
+    return trimesh.Trimesh(world, faces[:, ::-1].astype(np.int64), process=False)
+
+
+def save_mesh(mesh, path: str | os.PathLike) -> Path:
+    """Write ``mesh`` to ``path`` (.obj, .ply or .glb, chosen by the extension), atomically."""
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in MESH_FORMATS:
+        raise P2VError(f"unsupported mesh format {path.suffix!r}: use one of {', '.join(MESH_FORMATS)}", path)
+    with atomic_path(path) as tmp:
+        mesh.export(tmp, file_type=ext[1:])
+    return path
+
+
+def transform_mesh(mesh, matrix):
+    """A copy of ``mesh`` with vertices mapped by the 4×4 ``matrix`` (``x' = M [x; 1]``).
+
+    Use it to write a result into another frame, e.g. object → COLMAP world with the
+    similarity found by aligning the cameras. Reflections keep outward normals (trimesh
+    reverses the winding when ``det < 0``).
+    """
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise ValueError(f"transform_mesh: matrix must be a finite 4x4 array, got shape {m.shape}")
+    out = mesh.copy()
+    out.apply_transform(m)
+    return out
+
+
+# --------------------------------------------------------------------------- voxels
+
+
+def save_voxels(prob, placement: GridPlacement, out_dir: str | os.PathLike, stem: str, threshold: float = DEFAULT_LEVEL) -> dict[str, Path]:
+    """Write ``<stem>.binvox`` (``prob ≥ threshold``) and ``<stem>.npz`` (probabilities) into ``out_dir``.
+
+    The ``.npz`` holds ``probabilities`` (float16 ``[x, y, z]``), ``translate`` (3,),
+    ``scale``, ``resolution`` and ``threshold``; :func:`load_voxels` reads it back.
+    Thresholding is inclusive, like the IoU. Returns ``{"binvox": path, "npz": path}``.
+    """
+    from p2v.data.binvox import write_binvox
+
+    v = _volume_numpy(prob)
+    _check_placement(v, placement)
+    out_dir = Path(out_dir)
+    paths = {"binvox": out_dir / f"{stem}.binvox", "npz": out_dir / f"{stem}.npz"}
+    write_binvox(paths["binvox"], v >= threshold, placement)
+    with atomic_open(paths["npz"], "wb") as f:
+        np.savez_compressed(
+            f,
+            probabilities=v.astype(np.float16),
+            translate=np.asarray(placement.translate, dtype=np.float64),
+            scale=np.float64(placement.scale),
+            resolution=np.int64(placement.resolution),
+            threshold=np.float64(threshold),
+        )
+    return paths
+
+
+def load_voxels(path: str | os.PathLike) -> tuple[np.ndarray, GridPlacement, float]:
+    """Read a :func:`save_voxels` ``.npz``: ``(probabilities float32 (R, R, R), placement, threshold)``."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            prob = z["probabilities"].astype(np.float32)
+            placement = GridPlacement(int(z["resolution"]), tuple(float(t) for t in z["translate"]), float(z["scale"]))
+            threshold = float(z["threshold"])
+    except FileNotFoundError:
+        raise P2VError("voxel file not found", path) from None
+    except (OSError, KeyError, ValueError) as e:
+        raise P2VError(f"not a p2v voxel .npz ({e})", path) from None
+    if prob.ndim != 3 or prob.shape[0] != placement.resolution:
+        raise P2VError(f"voxel .npz grid {prob.shape} does not match its resolution {placement.resolution}", path)
+    return prob, placement, threshold
+
+
+def save_reconstruction(
+    prob,
+    placement: GridPlacement,
+    out_dir: str | os.PathLike,
+    stem: str = "reconstruction",
+    threshold: float = DEFAULT_LEVEL,
+    mesh_formats: Sequence[str] = (".obj",),
+    transform=None,
+) -> dict[str, Path]:
+    """Write the voxels (.binvox, .npz) and the mesh in each of ``mesh_formats``.
+
+    With ``transform`` (4×4), the meshes are written in that frame instead of the object
+    frame (the voxel files keep the object-frame placement). Returns ``{kind: path}``.
+    """
+    paths = save_voxels(prob, placement, out_dir, stem, threshold)
+    mesh = volume_to_mesh(prob, placement, threshold)
+    if transform is not None:
+        mesh = transform_mesh(mesh, transform)
+    for ext in mesh_formats:
+        ext = ext if ext.startswith(".") else f".{ext}"
+        paths[ext[1:]] = save_mesh(mesh, Path(out_dir) / f"{stem}{ext}")
+    return paths
+
+
+# --------------------------------------------------------------------------- pictures
+
+
+def _view_camera(center: np.ndarray, radius: float, azimuth: float, elevation: float, size: int):
+    """(K, R, t) of a camera on R2N2's orbit around ``center`` framing a sphere of ``radius``."""
+    from calib.cameras import look_at, r2n2_intrinsics
+
+    K = r2n2_intrinsics(size)
+    half_fov = math.atan(size / 2.0 / K[0, 0])
+    dist = 1.08 * radius / math.sin(half_fov)
+    az, el = math.radians(azimuth), math.radians(elevation)
+    eye = center + dist * np.array([math.cos(el) * math.cos(az), math.sin(el), math.cos(el) * math.sin(az)])
+    R, t = look_at(eye, center)
+    return K, R, t, eye
+
+
+def render_mesh_views(
+    mesh,
+    views: Sequence[tuple[float, float]] = DEFAULT_VIEWS,
+    size: int = 256,
+    center=None,
+    radius: float | None = None,
+    color: tuple[float, float, float] = (0.62, 0.64, 0.68),
+) -> list[np.ndarray]:
+    """Shaded pictures ``(size, size, 3) uint8`` of a mesh, grey on white, one per ``(az, el)``.
+
+    Cameras orbit ``center`` (default: the mesh's bounding-box centre) as R2N2's renderer
+    places them (+Y up, ``C = d (cos el cos az, sin el, cos el sin az)``), with R2N2's
+    intrinsics, far enough to see a sphere of ``radius`` (default: the mesh's extent).
+    Rays are cast with open3d's ``RaycastingScene`` (CPU, no display); shading is Lambert
+    from a light near the camera plus ambient light.
+    """
+    import open3d as o3d
+
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if center is None:
+        center = 0.5 * (verts.min(0) + verts.max(0)) if len(verts) else np.zeros(3)
+    center = np.asarray(center, dtype=np.float64)
+    if radius is None:
+        radius = float(np.linalg.norm(verts - center, axis=1).max()) if len(verts) else 0.5
+    radius = max(float(radius), 1e-6)
+    scene = None
+    if len(faces):
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    # Pixel centres at i + 0.5 (docs/conventions.md).
+    j, i = np.mgrid[0:size, 0:size].astype(np.float64) + 0.5
+    pix = np.stack([i, j, np.ones_like(i)], -1).reshape(-1, 3)
+    images = []
+    for az, el in views:
+        img = np.ones((size * size, 3))
+        if scene is not None:
+            K, R, t, eye = _view_camera(center, radius, az, el, size)
+            dirs = pix @ np.linalg.inv(K).T @ R  # camera rays in world coordinates (Rᵀ d)
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            rays = np.concatenate([np.broadcast_to(eye, dirs.shape), dirs], 1).astype(np.float32)
+            hit = scene.cast_rays(o3d.core.Tensor(rays))
+            t_hit = hit["t_hit"].numpy()
+            mask = np.isfinite(t_hit)
+            n = hit["primitive_normals"].numpy().astype(np.float64)[mask]
+            d = dirs[mask]
+            n *= -np.sign(np.sum(n * d, 1, keepdims=True) + 1e-12)  # face the camera (inside walls too)
+            # Light from above-left of the camera: the shape reads better than with a pure headlight.
+            light = -(0.85 * R[2] + 0.35 * R[1] + 0.35 * R[0])
+            light /= np.linalg.norm(light)
+            lambert = np.clip(n @ light, 0.0, 1.0)
+            shade = 0.28 + 0.72 * lambert
+            img[mask] = shade[:, None] * np.asarray(color)
+        images.append((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(size, size, 3))
+    return images
+
+
+def render_volume_views(
+    prob,
+    placement: GridPlacement,
+    views: Sequence[tuple[float, float]] = DEFAULT_VIEWS,
+    size: int = 256,
+    level: float = DEFAULT_LEVEL,
+    radius: float | None = None,
+) -> list[np.ndarray]:
+    """Pictures ``(size, size, 3) uint8`` of a reconstruction ``prob (R, R, R)`` from ``views``.
+
+    The marching-cubes mesh (:func:`volume_to_mesh`) is drawn by :func:`render_mesh_views`
+    around the centre of the grid's cube; ``radius`` defaults to the cube's half-diagonal
+    (so every reconstruction in the same grid is drawn at the same scale). An empty
+    reconstruction gives white pictures.
+    """
+    mesh = volume_to_mesh(prob, placement, level)
+    center = np.asarray(placement.translate, dtype=np.float64) + placement.scale / 2.0
+    if radius is None:
+        radius = placement.scale * math.sqrt(3.0) / 2.0
+    return render_mesh_views(mesh, views, size, center, radius)
+
+
+def _to_rgb(img) -> np.ndarray:
+    """uint8 RGB (H, W, 3) from gray, RGB or RGBA (composited over white)."""
+    a = np.asarray(img)
+    if a.dtype != np.uint8:
+        a = np.clip(a * (255.0 if a.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, -1)
+    if a.ndim != 3 or a.shape[-1] not in (3, 4):
+        raise ValueError(f"input image must be (H, W), (H, W, 3) or (H, W, 4), got {a.shape}")
+    if a.shape[-1] == 4:
+        alpha = a[..., 3:].astype(np.float64) / 255.0
+        a = (a[..., :3] * alpha + 255.0 * (1 - alpha) + 0.5).astype(np.uint8)
+    return a
+
+
+def preview_size(n_inputs: int, n_views: int, has_gt: bool, tile: int = 192, title: bool = False, max_inputs: int = 8) -> tuple[int, int]:
+    """``(width, height)`` in pixels of the :func:`save_preview` picture."""
+    cols = max(min(n_inputs, max_inputs), n_views, 1)
+    rows = (1 if n_inputs else 0) + 1 + (1 if has_gt else 0)
+    return _MARGIN + cols * (tile + _MARGIN), (_TITLE_H if title else 0) + rows * (_LABEL_H + tile + _MARGIN) + _MARGIN
+
+
+_MARGIN = 8
+_LABEL_H = 20
+_TITLE_H = 30
+
+
+def _font(size: int):
+    """DejaVu Sans from matplotlib (wide Unicode coverage: °, —, é), else PIL's default font."""
+    from PIL import ImageFont
+
+    try:
+        from matplotlib import font_manager
+
+        return ImageFont.truetype(font_manager.findfont("DejaVu Sans", fallback_to_default=True), size)
+    except Exception:  # noqa: BLE001 - any font problem: fall back, a caption is not worth a crash
+        try:
+            return ImageFont.load_default(size=size)
+        except TypeError:  # Pillow without FreeType: the bitmap font takes no size
+            return ImageFont.load_default()
+
+
+def save_preview(
+    path: str | os.PathLike,
+    input_images: Sequence[np.ndarray],
+    prob,
+    placement: GridPlacement,
+    gt=None,
+    title: str | None = None,
+    views: Sequence[tuple[float, float]] = DEFAULT_VIEWS,
+    tile: int = 192,
+    level: float = DEFAULT_LEVEL,
+    max_inputs: int = 8,
+) -> Path:
+    """One PNG: the input views in a row, the reconstruction from each of ``views`` below,
+    and the ground truth (``gt (R', R', R')`` in the same cube, e.g. a binvox) in a third row.
+
+    Every row is named and every tile is ``tile`` pixels square, tagged with its input
+    number or viewing angle; at most ``max_inputs`` inputs are shown (the row's name says
+    how many there were). The size is :func:`preview_size`.
+    Reconstruction and ground truth are drawn at the same scale from the same cameras.
+    """
+    from PIL import Image, ImageDraw, ImageFont
+
+    path = Path(path)
+    n_in = len(input_images)
+    shown = list(input_images[:max_inputs])
+    width, height = preview_size(n_in, len(views), gt is not None, tile, title is not None, max_inputs)
+    canvas = Image.new("RGB", (width, height), "white")
+    draw = ImageDraw.Draw(canvas)
+    font, big = _font(14), _font(18)
+    y = _MARGIN // 2
+    if title is not None:
+        draw.text((_MARGIN, y + 2), title, fill=(0, 0, 0), font=big)
+        y += _TITLE_H
+    else:
+        y = 0
+
+    small = _font(max(9, min(13, tile // 12)))
+
+    def put_row(heading: str, images: list[np.ndarray], tags: list[str], y0: int) -> int:
+        # The row's name goes in the band above it; each tile carries a short tag in its
+        # bottom-left corner, so captions never run into the next tile.
+        draw.text((_MARGIN, y0 + 3), heading, fill=(30, 30, 30), font=font)
+        for c, (img, tag) in enumerate(zip(images, tags)):
+            x0, t0 = _MARGIN + c * (tile + _MARGIN), y0 + _LABEL_H
+            im = Image.fromarray(_to_rgb(img))
+            im.thumbnail((tile, tile), Image.Resampling.LANCZOS)
+            if im.width < tile and im.height < tile:  # small inputs (137 px) are enlarged to fill
+                s = tile / max(im.width, im.height)
+                im = im.resize((max(1, round(im.width * s)), max(1, round(im.height * s))), Image.Resampling.LANCZOS)
+            canvas.paste(im, (x0 + (tile - im.width) // 2, t0 + (tile - im.height) // 2))
+            draw.rectangle([x0 - 1, t0 - 1, x0 + tile, t0 + tile], outline=(200, 200, 200))
+            bbox = draw.textbbox((0, 0), tag, font=small)
+            tx, ty = x0 + 3, t0 + tile - (bbox[3] - bbox[1]) - 7
+            draw.rectangle([tx - 2, ty - 1, tx + bbox[2] + 2, ty + bbox[3] + 1], fill=(255, 255, 255))
+            draw.text((tx, ty - bbox[1] + 1), tag, fill=(90, 90, 90), font=small)
+        return y0 + _LABEL_H + tile + _MARGIN
+
+    if n_in:
+        heading = f"input views ({n_in})" if n_in <= len(shown) else f"input views (first {len(shown)} of {n_in})"
+        y = put_row(heading, shown, [str(k + 1) for k in range(len(shown))], y)
+    v = _volume_numpy(prob)
+    _check_placement(v, placement)
+    meshes = {f"reconstruction (surface at p = {level:g})": volume_to_mesh(v, placement, level)}
+    if gt is not None:
+        g = _volume_numpy(gt, "gt")
+        meshes["ground truth"] = volume_to_mesh(g, placement.with_resolution(g.shape[0]), 0.5)
+    # One centre and radius for both rows, so that they are drawn at the same scale.
+    center = np.asarray(placement.translate, dtype=np.float64) + placement.scale / 2.0
+    extents = [np.linalg.norm(np.asarray(m.vertices) - center, axis=1).max() for m in meshes.values() if len(m.vertices)]
+    radius = max(extents) if extents else placement.scale / 2.0
+    tags = [f"az {az:g}° el {el:g}°" for az, el in views]
+    for name, mesh in meshes.items():
+        heading = name + (": empty, no voxel above the threshold" if not len(mesh.faces) else "")
+        y = put_row(heading, render_mesh_views(mesh, views, tile, center, radius), tags, y)
+    with atomic_path(path) as tmp:
+        canvas.save(tmp, format="PNG")
+    return path
