@@ -1,0 +1,235 @@
+"""The calibrated route: LSM (Kar et al. 2017) with a selectable fusion of the views.
+
+Pipeline, for ``B`` samples of ``V`` views (views folded into the batch everywhere)::
+
+    images (B·V, 3, 224, 224) --ImageUNet/ResNetStem--> features (B·V, 32, 112, 112)
+      --unproject_features(K, R, t, grid)--> per-view grids (B·V, 32 + depth + validity, R³)
+      --per-view 3D block (shared, 2 × Conv3d 3³)--> per-view feature grids (B·V, 32, R³)
+      --fusion over views--> fused feature grid (B, 32, R³)
+      --UNet3d--> occupancy logits (B, R, R, R)
+
+What is fused, and why: the **per-view feature grids** (not coarse occupancy volumes, as
+in Pix2Vox++). LSM fuses features, before its 3D U-Net, and the paper's LSM-Ctx-Fusion is
+"LSM with its recurrent fusion replaced by the multi-scale context-aware fusion". Fusing
+features at this one place keeps the input of the 3D U-Net the same kind of tensor
+(32 channels at R³) for all fusions, so a comparison of ``gru`` / ``avg`` / ``mctx`` changes
+the fusion and nothing else. The per-view 3D block runs for every fusion for the same
+reason; it lets the scoring network of ``mctx`` (and the GRU's gates) look at local 3D
+context rather than at single unprojected samples.
+
+* ``gru``: LSM's 3D conv-GRU over the views in input order (order-dependent; the baseline).
+* ``avg``: mean over views (:class:`p2v.models.fusion.AverageFusion`).
+* ``mctx``: Pix2Vox++'s multi-scale context-aware fusion, the same module as the
+  uncalibrated route (:class:`p2v.models.fusion.MultiScaleContextFusion`); each view's
+  feature grid is both the context that is scored and the value that is averaged.
+* ``ctx``: Pix2Vox v1's context-aware fusion (the paper's ablation), likewise.
+
+Voxels are placed per sample by the grid of its voxel file (``grid_translate``,
+``grid_scale``: the binvox header), in the cameras' world frame (docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import Tensor, nn
+
+from lsm_fusion.gru import ConvGRU3d
+from lsm_fusion.unet2d import build_image_encoder
+from lsm_fusion.unet3d import UNet3d, conv3d_bn_relu
+from lsm_fusion.unproject import grid_centers, unproject_features
+from p2v.models.fusion import AverageFusion, ContextFusion, MultiScaleContextFusion
+
+ENCODERS: tuple[str, ...] = ("unet", "resnet")
+FUSIONS: tuple[str, ...] = ("gru", "avg", "mctx", "ctx")
+RESOLUTIONS: tuple[int, ...] = (32, 64)
+
+
+@dataclass(frozen=True)
+class LSMConfig:
+    """Configuration of :class:`LSMFusionNet`.
+
+    Attributes:
+        encoder: ``"unet"`` (LSM's 2D U-Net) or ``"resnet"`` (Pix2Vox++'s ResNet-18 stem).
+        feature_channels: channels of the 2D feature maps (LSM: 32).
+        fusion: ``"gru"`` (LSM), ``"avg"``, ``"mctx"`` (LSM-Ctx-Fusion) or ``"ctx"``.
+        resolution: voxels per side of the output, 32 or 64.
+        image_size: side of the square input images in pixels (224); the encoders output
+            half of it.
+        depth_channel: append the voxel's relative camera depth to the unprojected features.
+        validity_channel: append the in-front-and-inside-the-image mask.
+        grid_channels: channels of the per-view feature grids, the fused grid and the GRU
+            hidden state.
+        unet3d_channels: channels per level of the 3D U-Net; ``None`` = ``(32, 64, 128)`` at
+            32³ (coarsest 8³), ``(32, 64, 128, 256)`` at 64³ (coarsest 8³ too).
+        mctx_hidden: channels of the first four layers of the mctx scoring network (9).
+    """
+
+    encoder: str = "unet"
+    feature_channels: int = 32
+    fusion: str = "gru"
+    resolution: int = 32
+    image_size: int = 224
+    depth_channel: bool = True
+    validity_channel: bool = True
+    grid_channels: int = 32
+    unet3d_channels: tuple[int, ...] | None = None
+    mctx_hidden: int = 9
+
+    def __post_init__(self) -> None:
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
+        if self.fusion not in FUSIONS:
+            raise ValueError(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
+        if self.resolution not in RESOLUTIONS:
+            raise ValueError(f"resolution must be one of {RESOLUTIONS}, got {self.resolution}")
+        if self.image_size <= 0 or self.image_size % 16:
+            raise ValueError(f"image_size must be a positive multiple of 16, got {self.image_size}")
+        if self.unet3d_channels is not None:
+            object.__setattr__(self, "unet3d_channels", tuple(int(c) for c in self.unet3d_channels))
+
+    @property
+    def levels3d(self) -> tuple[int, ...]:
+        """The 3D U-Net's channels per level, with the default resolved."""
+        if self.unet3d_channels is not None:
+            return self.unet3d_channels
+        return (32, 64, 128) if self.resolution == 32 else (32, 64, 128, 256)
+
+    @property
+    def unprojected_channels(self) -> int:
+        """Channels of one view's unprojected grid: features + depth + validity."""
+        return self.feature_channels + int(self.depth_channel) + int(self.validity_channel)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        if d["unet3d_channels"] is not None:
+            d["unet3d_channels"] = list(d["unet3d_channels"])
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "LSMConfig":
+        known = {f.name for f in fields(LSMConfig)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown LSMConfig keys: {', '.join(unknown)}")
+        return LSMConfig(**d)
+
+
+@dataclass
+class LSMOutput:
+    """What :class:`LSMFusionNet` returns.
+
+    Attributes:
+        logits: ``(B, R, R, R)`` occupancy logits, ``[x, y, z]``.
+        volume: ``(B, R, R, R)`` occupancy probabilities, ``sigmoid(logits)``.
+        weights: ``(B, V, 1, R, R, R)`` per-voxel view weights of ``mctx``/``ctx`` (sum 1
+            over V), ``None`` for ``gru`` and ``avg``.
+    """
+
+    logits: Tensor
+    volume: Tensor
+    weights: Tensor | None
+
+
+class LSMFusionNet(nn.Module):
+    """LSM with a selectable fusion; see the module docstring for the pipeline."""
+
+    def __init__(self, config: LSMConfig | None = None):
+        super().__init__()
+        self.config = config = config or LSMConfig()
+        self.encoder = build_image_encoder(config.encoder, config.feature_channels)
+        g = config.grid_channels
+        # Shared over views: local 3D context for the fusion (module docstring).
+        self.view_block = nn.Sequential(conv3d_bn_relu(config.unprojected_channels, g), conv3d_bn_relu(g, g))
+        if config.fusion == "gru":
+            self.fusion: nn.Module = ConvGRU3d(g, g)
+        elif config.fusion == "avg":
+            self.fusion = AverageFusion()
+        elif config.fusion == "mctx":
+            self.fusion = MultiScaleContextFusion(context_channels=g, hidden=config.mctx_hidden)
+        else:
+            self.fusion = ContextFusion(context_channels=g)
+        self.unet3d = UNet3d(g, config.levels3d)
+
+    def fuse(self, grids: Tensor, views: int) -> tuple[Tensor, Tensor | None]:
+        """Per-view feature grids ``(B·V, C, R³)`` -> fused ``(B, C, R³)`` and weights or ``None``."""
+        if self.config.fusion == "gru":
+            return self.fusion(grids, views), None
+        fused, weights = self.fusion(grids, grids, views)
+        return fused, (None if self.config.fusion == "avg" else weights)
+
+    def forward(
+        self,
+        images: Tensor,
+        K: Tensor,
+        R: Tensor,
+        t: Tensor,
+        image_size: Tensor,
+        grid_translate: Tensor,
+        grid_scale: Tensor,
+    ) -> LSMOutput:
+        """Reconstruct ``B`` objects from ``V`` calibrated views each.
+
+        Arguments as :meth:`fused_grid`. Returns :class:`LSMOutput` at
+        ``R = config.resolution``.
+        """
+        fused, weights = self.fused_grid(images, K, R, t, image_size, grid_translate, grid_scale)
+        logits = self.unet3d(fused)
+        return LSMOutput(logits=logits, volume=torch.sigmoid(logits), weights=weights)
+
+    def fused_grid(
+        self,
+        images: Tensor,
+        K: Tensor,
+        R: Tensor,
+        t: Tensor,
+        image_size: Tensor,
+        grid_translate: Tensor,
+        grid_scale: Tensor,
+    ) -> tuple[Tensor, Tensor | None]:
+        """Everything up to the 3D U-Net: the fused feature grid ``(B, grid_channels, R³)``.
+
+        Args:
+            images: ``(B, V, 3, S, S)`` normalised images, ``S = config.image_size``.
+            K, R: ``(B, V, 3, 3)``; t: ``(B, V, 3)``: each view's camera (world→camera,
+                OpenCV axes, corner-origin pixels of the image ``K`` refers to).
+            image_size: ``(B, V, 2)`` ``(W, H)`` of the image ``K`` refers to.
+            grid_translate: ``(B, 3)``, grid_scale: ``(B,)``: each sample's voxel grid.
+
+        Returns:
+            ``(fused, weights)``: ``(B, grid_channels, R, R, R)`` and ``(B, V, 1, R, R, R)``
+            or ``None`` (see :class:`LSMOutput`).
+        """
+        cfg = self.config
+        if images.ndim != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
+        b, v = images.shape[:2]
+        if images.shape[-2:] != (cfg.image_size, cfg.image_size):
+            raise ValueError(f"images must be {cfg.image_size}×{cfg.image_size} (config.image_size), got {tuple(images.shape[-2:])}")
+        for name, x, tail in (("K", K, (3, 3)), ("R", R, (3, 3)), ("t", t, (3,)), ("image_size", image_size, (2,))):
+            if tuple(x.shape) != (b, v) + tail:
+                raise ValueError(f"{name} must be {(b, v) + tail}, got {tuple(x.shape)}")
+        features = self.encoder(images.flatten(0, 1))  # (B·V, C, S/2, S/2)
+        centers = grid_centers(grid_translate.to(torch.float32), grid_scale.to(torch.float32), cfg.resolution)
+        grids = unproject_features(
+            features,
+            K.flatten(0, 1),
+            R.flatten(0, 1),
+            t.flatten(0, 1),
+            image_size.flatten(0, 1),
+            centers,
+            depth_channel=cfg.depth_channel,
+            validity_channel=cfg.validity_channel,
+        )  # (B·V, C + extras, R, R, R)
+        return self.fuse(self.view_block(grids), v)
+
+
+def build_lsm(**kwargs) -> LSMFusionNet:
+    """``LSMFusionNet(LSMConfig(**kwargs))``."""
+    return LSMFusionNet(LSMConfig(**kwargs))
+
+
+def count_parameters(model: nn.Module, trainable_only: bool = True) -> int:
+    """Number of (trainable) parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
