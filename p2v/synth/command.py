@@ -84,7 +84,7 @@ def build_config(args: argparse.Namespace):
         voxels=voxels,
         seed=args.seed,
         supersample=args.supersample,
-        hr_splits=tuple(x.strip() for x in args.hr_splits.split(",") if x.strip()),
+        hr_splits=tuple(x.strip() for x in getattr(args, "hr_splits", "train,val,test").split(",") if x.strip()),
     )
 
 
