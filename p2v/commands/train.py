@@ -1,0 +1,90 @@
+"""``p2v train``: train either route on a data root in the ShapeNet/R2N2 layout."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train Pix2Vox++ (uncalibrated) or LSM-Ctx-Fusion (calibrated)", description=__doc__)
+    p.add_argument("--data", required=True, help="data root (ShapeNetRendering/, ShapeNetVox32/, split.json)")
+    p.add_argument("--out", required=True, help="run folder: checkpoints (last, best), log.csv")
+    p.add_argument("--split", dest="split_file", help="split JSON (default DATA/split.json), e.g. the official ShapeNet.json")
+    p.add_argument("--route", choices=["uncalibrated", "calibrated"], default="uncalibrated")
+    p.add_argument("--variant", choices=["F", "A"], default="F", help="Pix2Vox++/F or /A (uncalibrated route)")
+    p.add_argument("--resolution", type=int, choices=[32, 64, 128], default=32)
+    p.add_argument("--fusion", choices=["mctx", "ctx", "avg", "gru"], default="mctx", help="gru only for the calibrated route (LSM's baseline)")
+    p.add_argument("--refiner", action=argparse.BooleanOptionalAction, default=None, help="default: on for A, off for F (the paper)")
+    p.add_argument("--encoder", choices=["unet", "resnet"], default="unet", help="calibrated route's image encoder")
+    p.add_argument("--backbone-weights", help="torchvision ImageNet state dict file for the ResNet (no downloads)")
+    p.add_argument("--stage1-epochs", type=int, default=20, help="single-view epochs (calibrated: added to stage 2)")
+    p.add_argument("--stage2-epochs", type=int, default=10, help="multi-view epochs")
+    p.add_argument("--max-views", type=int, default=5, help="stage 2 draws 1..max-views views per batch")
+    p.add_argument("--freeze", action=argparse.BooleanOptionalAction, default=True, help="freeze encoder/decoder in stage 2 (the author's prescription)")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast where the CPU/GPU supports it")
+    p.add_argument("--random-yaw", action="store_true", help="calibrated route: rotate each scene by a random yaw (cameras + voxels)")
+    p.add_argument("--categories", help="comma-separated synset ids to train on")
+    p.add_argument("--max-objects-per-category", type=int)
+    p.add_argument("--steps-per-epoch", type=int, help="cap steps per epoch (quick runs)")
+    p.add_argument("--val-views", type=int, default=0)
+    p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True, help="resume from OUT/last.json if present")
+    p.add_argument("--init", dest="init_from", help="start from another checkpoint's matching tensors (e.g. a stage-1 run)")
+    p.add_argument("--print-config", action="store_true", help="print the config as JSON and exit")
+    p.set_defaults(func=run)
+
+
+def config_from_args(args: argparse.Namespace):
+    from p2v.errors import P2VError
+    from p2v.train import TrainConfig, default_stages
+
+    if args.route == "uncalibrated":
+        if args.fusion == "gru":
+            raise P2VError("--fusion gru belongs to the calibrated route (LSM); Pix2Vox++ takes mctx, ctx or avg")
+        from p2v.models import ModelConfig
+
+        model = ModelConfig(variant=args.variant, resolution=args.resolution, fusion=args.fusion, refiner=args.variant == "A" if args.refiner is None else args.refiner).to_dict()
+    else:
+        if args.fusion == "ctx":
+            raise P2VError("--fusion ctx is Pix2Vox v1's; the calibrated route takes gru, avg or mctx")
+        from lsm_fusion import LSMConfig
+
+        model = LSMConfig(encoder=args.encoder, fusion=args.fusion, resolution=args.resolution).to_dict()
+    if args.max_views < 1 or args.batch_size < 1:
+        raise P2VError("--max-views and --batch-size must be at least 1")
+    return TrainConfig(
+        data=args.data,
+        out=args.out,
+        route=args.route,
+        model=model,
+        split_file=args.split_file,
+        categories=args.categories.split(",") if args.categories else None,
+        resolution=args.resolution,
+        stages=default_stages(args.route, args.stage1_epochs, args.stage2_epochs, args.max_views, args.freeze, args.lr),
+        batch_size=args.batch_size,
+        workers=args.workers,
+        seed=args.seed,
+        bf16=args.bf16,
+        random_yaw=args.random_yaw,
+        val_views=args.val_views,
+        max_objects_per_category=args.max_objects_per_category,
+        steps_per_epoch=args.steps_per_epoch,
+        resume=args.resume,
+        init_from=args.init_from,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.print_config:
+        print(json.dumps(cfg.to_dict(), indent=2))
+        return 0
+    from p2v.train import train
+
+    summary = train(cfg, backbone_weights=args.backbone_weights)
+    print(f"best validation IoU@0.3 {summary['best_val_iou']:.4f} (epoch {summary['best_epoch']}); checkpoints in {summary['out']}")
+    return 0

@@ -1,0 +1,120 @@
+"""The trainer learns, checkpoints are safe, and evaluation runs end to end on rendered data."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from p2v.errors import P2VError
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory) -> Path:
+    from p2v.synth.command import render_dataset
+    from p2v.synth.presets import RenderConfig
+
+    root = tmp_path_factory.mktemp("tiny")
+    cfg = RenderConfig(synsets=("02933112", "02958343"), objects_per_category=7, views=6, size=137, hr_size=0, voxels=(32,), seed=3)
+    render_dataset(root, cfg, workers=1, progress=False)
+    return root
+
+
+def _cfg(root: Path, out: Path, **kw):
+    from p2v.models import ModelConfig
+    from p2v.train import Stage, TrainConfig
+
+    base = dict(
+        data=str(root),
+        out=str(out),
+        route="uncalibrated",
+        model=ModelConfig(variant="F", resolution=32, fusion="mctx", refiner=False).to_dict(),
+        stages=[Stage("single-view", 2, 1, False, False, 1e-3, None), Stage("multi-view", 1, 3, True, True, 1e-3, None)],
+        batch_size=4,
+        workers=0,
+        seed=1,
+        bf16=False,
+        cache_images=True,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_pipeline_learns_tiny_set(tiny_root, tmp_path):
+    """A few hundred steps drive the training IoU above 0.8 (the networks and the loop learn)."""
+    from p2v.checkpoint import load_checkpoint
+    from p2v.routes import get_route
+    from p2v.train import Stage, make_dataset, make_loader, train, validate
+
+    cfg = _cfg(tiny_root, tmp_path / "run", stages=[Stage("single-view", 75, 1, False, False, 1e-3, 60)], bf16=True)
+    summary = train(cfg, progress=False)
+    model, meta = load_checkpoint(tmp_path / "run" / "last")
+    ds = make_dataset(cfg, "train", 1, train=False)
+    score = validate(model, get_route("uncalibrated"), make_loader(ds, 8, 0, False, 0, False, False), 1, torch.device("cpu"), False)
+    assert score > 0.8, f"training IoU {score:.3f} after {len(summary['history'])} epochs"
+    assert meta["dataset_hash"] and meta["model_config"]["variant"] == "F"
+
+
+def test_checkpoint_refuses_tampered_weights(tiny_root, tmp_path):
+    from p2v.checkpoint import load_checkpoint, save_checkpoint
+    from p2v.models import build_model
+
+    model = build_model("F", 32)
+    save_checkpoint(tmp_path / "m", model, {"route": "uncalibrated", "model_config": model.config.to_dict()})
+    load_checkpoint(tmp_path / "m")
+    raw = bytearray((tmp_path / "m.safetensors").read_bytes())
+    raw[-10] ^= 0xFF
+    (tmp_path / "m.safetensors").write_bytes(bytes(raw))
+    with pytest.raises(P2VError, match="sha256"):
+        load_checkpoint(tmp_path / "m")
+    meta = json.loads((tmp_path / "m.json").read_text())
+    meta["model_config"]["variant"] = "Z"
+    (tmp_path / "m.json").write_text(json.dumps(meta))
+    with pytest.raises(P2VError, match="sha256|model config"):
+        load_checkpoint(tmp_path / "m")
+
+
+def test_two_stages_freeze_and_resume(tiny_root, tmp_path):
+    """Stage 2 freezes encoder and decoder; a finished run resumes to a no-op; evaluation runs."""
+    from p2v.checkpoint import load_state
+    from p2v.evaluate import EvalConfig, evaluate
+    from p2v.routes import get_route
+    from p2v.train import make_dataset, train
+
+    cfg = _cfg(tiny_root, tmp_path / "run", steps_per_epoch=2)
+    train(cfg, progress=False)
+    meta = json.loads((tmp_path / "run" / "last.json").read_text())
+    assert meta["stage"] == "multi-view" and meta["global_epoch"] == 2
+    assert (tmp_path / "run" / "best.json").exists()
+    s1 = dict(load_state(tmp_path / "run" / "last")[0])
+    again = train(cfg, progress=False)  # resumes after the last epoch: nothing left to do
+    assert again["history"] == []
+    from p2v.checkpoint import load_checkpoint
+
+    model, _ = load_checkpoint(tmp_path / "run" / "last")
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, s1[k].to(v.dtype)), k
+    ds = make_dataset(cfg, "test", 4, train=False)
+    summary = evaluate(model, get_route("uncalibrated"), ds, EvalConfig(view_counts=(1, 2, 4), batch_size=2, workers=0), progress=False)
+    assert set(summary["results"]) == {"1", "2", "4"}
+    assert summary["results"]["1"]["n_samples"] == len(ds)
+    assert 0.0 <= summary["results"]["4"]["mean_over_samples"]["iou@0.3"] <= 1.0
+
+
+def test_stage_two_trains_only_fusion_when_frozen(tiny_root, tmp_path):
+    from p2v.checkpoint import load_state
+    from p2v.train import Stage, train
+
+    cfg = _cfg(tiny_root, tmp_path / "a", stages=[Stage("single-view", 1, 1, False, False, 1e-3, None)], steps_per_epoch=1)
+    train(cfg, progress=False)
+    before = load_state(tmp_path / "a" / "last")[0]
+    cfg2 = _cfg(tiny_root, tmp_path / "b", stages=[Stage("multi-view", 1, 3, True, True, 1e-3, None)], steps_per_epoch=2, init_from=str(tmp_path / "a" / "last"))
+    train(cfg2, progress=False)
+    after = load_state(tmp_path / "b" / "last")[0]
+    enc = [k for k in before if k.startswith(("encoder.", "decoder."))]
+    fus = [k for k in before if k.startswith("fusion.") and before[k].is_floating_point() and "running" not in k]
+    assert enc and fus
+    assert all(torch.equal(before[k], after[k]) for k in enc)  # frozen, BatchNorm statistics included
+    assert any(not torch.equal(before[k], after[k]) for k in fus)
