@@ -63,7 +63,7 @@ class TrainConfig:
     batch_size: int = 32
     workers: int = 2
     seed: int = 0
-    bf16: bool = True
+    bf16: bool = False  # bf16 autocast: measured slower than fp32 for 3-D conv backward on these CPUs
     channels_last: bool = True
     random_yaw: bool = False  # calibrated route: rotate each scene about +Y (cameras + voxels)
     val_views: int = 0  # views for validation (0: the stage's max_views)
@@ -111,6 +111,22 @@ def autocast(device: torch.device, enabled: bool):
     if not enabled:
         return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def to_channels_last(model: nn.Module) -> nn.Module:
+    """Channels-last weights for every 2-D and 3-D convolution (in place).
+
+    On this project's CPUs oneDNN runs the small-channel 3-D (transposed) convolutions of the
+    decoder, fusion and refiner 2–3× faster in channels-last-3d than in NCDHW, backward
+    included; activations follow the weights' layout. State dicts stay loadable either way.
+    """
+    for m in model.modules():
+        w = getattr(m, "weight", None)
+        if isinstance(m, (nn.Conv3d, nn.ConvTranspose3d)) and w is not None:
+            w.data = w.data.contiguous(memory_format=torch.channels_last_3d)
+        elif isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) and w is not None:
+            w.data = w.data.contiguous(memory_format=torch.channels_last)
+    return model
 
 
 def seed_everything(seed: int) -> None:
@@ -304,8 +320,8 @@ def train(cfg: TrainConfig, device: str | torch.device | None = None, progress: 
         from p2v.models.encoder import load_backbone_weights
 
         load_backbone_weights(_unwrap(model).encoder, backbone_weights)
-    if cfg.channels_last and hasattr(model, "encoder"):
-        model.encoder.to(memory_format=torch.channels_last)  # 2-D convolutions only
+    if cfg.channels_last:
+        to_channels_last(model)
 
     max_views = max(s.max_views for s in cfg.stages)
     train_set = make_dataset(cfg, "train", max_views, train=True)

@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--views", type=int, nargs="+", default=[1, 2, 3, 4, 5, 8])
     ap.add_argument("--fusions", nargs="+", default=["mctx", "ctx", "avg"])
-    ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=False)
     args = ap.parse_args()
 
     import torch

@@ -17,6 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fusion", choices=["mctx", "ctx", "avg", "gru"], default="mctx", help="gru only for the calibrated route (LSM's baseline)")
     p.add_argument("--refiner", action=argparse.BooleanOptionalAction, default=None, help="default: on for A, off for F (the paper)")
     p.add_argument("--encoder", choices=["unet", "resnet"], default="unet", help="calibrated route's image encoder")
+    p.add_argument("--grid-channels", type=int, default=32, help="calibrated route: channels of the per-view feature grids (LSM: 32)")
+    p.add_argument("--unet3d-channels", type=int, nargs="+", help="calibrated route: channels per level of the 3D U-Net (default 32 64 128)")
+    p.add_argument("--feature-channels", type=int, default=32, help="calibrated route: channels of the 2D feature maps (LSM: 32)")
     p.add_argument("--backbone-weights", help="torchvision ImageNet state dict file for the ResNet (no downloads)")
     p.add_argument("--stage1-epochs", type=int, default=20, help="single-view epochs (calibrated: added to stage 2)")
     p.add_argument("--stage2-epochs", type=int, default=10, help="multi-view epochs")
@@ -26,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast where the CPU/GPU supports it")
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=False, help="bf16 autocast where the CPU/GPU supports it (off by default: slower than fp32 for 3-D conv backward on AVX-512/AMX CPUs here)")
     p.add_argument("--random-yaw", action="store_true", help="calibrated route: rotate each scene by a random yaw (cameras + voxels)")
     p.add_argument("--categories", help="comma-separated synset ids to train on")
     p.add_argument("--max-objects-per-category", type=int)
@@ -53,7 +56,14 @@ def config_from_args(args: argparse.Namespace):
             raise P2VError("--fusion ctx is Pix2Vox v1's; the calibrated route takes gru, avg or mctx")
         from lsm_fusion import LSMConfig
 
-        model = LSMConfig(encoder=args.encoder, fusion=args.fusion, resolution=args.resolution).to_dict()
+        model = LSMConfig(
+            encoder=args.encoder,
+            fusion=args.fusion,
+            resolution=args.resolution,
+            grid_channels=args.grid_channels,
+            feature_channels=args.feature_channels,
+            unet3d_channels=tuple(args.unet3d_channels) if args.unet3d_channels else None,
+        ).to_dict()
     if args.max_views < 1 or args.batch_size < 1:
         raise P2VError("--max-views and --batch-size must be at least 1")
     return TrainConfig(

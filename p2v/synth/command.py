@@ -25,6 +25,7 @@ def register(subparsers) -> None:
     p.add_argument("--size", type=int, default=None, metavar="PX", help="image size (default 137 for r2n2, 256 for things3d)")
     p.add_argument("--hr-size", type=int, default=512, metavar="PX", help="r2n2: size of the high-resolution copy, 0 to skip (default 512)")
     p.add_argument("--hr-splits", default="train,val,test", help="r2n2: splits whose objects get the high-resolution copy (e.g. 'test' for training sets; default all)")
+    p.add_argument("--texture-detail", metavar="CONTRAST,FREQ", help="r2n2: fix the fine texture layer, e.g. 0.8,100 (COLMAP registers few-view sets far more reliably; default: random per part)")
     p.add_argument("--voxels", default="32", help="comma-separated voxel resolutions (default 32)")
     p.add_argument("--supersample", type=int, default=4, help="anti-aliasing factor of the renders (default 4)")
     p.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
@@ -85,6 +86,7 @@ def build_config(args: argparse.Namespace):
         seed=args.seed,
         supersample=args.supersample,
         hr_splits=tuple(x.strip() for x in getattr(args, "hr_splits", "train,val,test").split(",") if x.strip()),
+        detail=_parse_detail(getattr(args, "texture_detail", None)),
     )
 
 
@@ -96,6 +98,18 @@ def _init_worker() -> None:
         cv2.setNumThreads(1)
     except ImportError:
         pass
+
+
+def _parse_detail(text: str | None) -> tuple[float, float] | None:
+    if not text:
+        return None
+    try:
+        c, f = (float(x) for x in text.split(","))
+    except ValueError:
+        raise P2VError(f"--texture-detail must be CONTRAST,FREQ (e.g. 0.8,100), got {text!r}") from None
+    if not (0 <= c <= 1 and 1 <= f <= 1000):
+        raise P2VError(f"--texture-detail contrast must be in [0, 1] and frequency in [1, 1000], got {text!r}")
+    return (c, f)
 
 
 def _work(job):

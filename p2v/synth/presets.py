@@ -92,6 +92,7 @@ class RenderConfig:
     seed: int = 0
     supersample: int = 4
     hr_splits: tuple[str, ...] = ("train", "val", "test")  # which objects get the high-resolution copy
+    detail: tuple[float, float] | None = None  # (contrast, cycles/unit) of the fine texture layer; None = random per part
 
     def params_hash(self) -> str:
         """SHA-256 (first 16 hex) of the parameters and the generator version."""
@@ -228,6 +229,9 @@ def render_r2n2_object(out: Path, config: RenderConfig, task: ObjectTask) -> dic
     from calib.cameras import r2n2_camera
 
     obj = make_object(task.synset, task.seed)
+    if config.detail is not None:  # stronger fine texture: what few-view COLMAP needs (calib benchmark)
+        for tex in obj.textures:
+            tex.detail, tex.detail_frequency = config.detail
     rng = np.random.default_rng(np.frombuffer(_key("views", config.seed, task.synset, task.index)[:16], np.uint32).tolist())
     lines = [format_metadata_line(r) for r in sample_r2n2_metadata(rng, config.views)]
     meta = np.stack([parse_metadata_line(l) for l in lines])  # the cameras are those of the file
