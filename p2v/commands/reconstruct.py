@@ -48,18 +48,23 @@ def _poses_from_source(source: str, image_paths: list[Path], rgba: list, out: Pa
         return res.cameras, res.registered, res.points, "colmap"
     path = Path(source)
     if path.is_dir():
-        cams, cam_names, points = conversions.read_colmap_model(path)
-        keep = [n for n in names if n in cam_names]
-        if len(keep) < 1:
+        model = conversions.read_colmap_model(path)
+        keep = [n for n in names if n in model.names]
+        if not keep:
             raise P2VError("none of the images is registered in this COLMAP model", path)
-        order = [cam_names.index(n) for n in keep]
-        return cams[order], keep, points, "colmap"
+        return model.cameras[[model.names.index(n) for n in keep]], keep, model.points, "colmap"
     if path.suffix == ".json":
-        cams, cam_names = conversions.read_any_cameras_json(path)
-        missing = [n for n in names if n not in cam_names]
+        try:
+            cams, cam_names = conversions.read_cameras_json(path)
+        except P2VError:
+            cams, cam_names = conversions.read_nerf_transforms(path)  # a NeRF transforms.json
+        cam_names = [Path(n).name for n in cam_names]
+        missing = [n for n in names if n not in cam_names and Path(n).stem not in [Path(c).stem for c in cam_names]]
         if missing:
-            raise P2VError(f"cameras file has no entry for {len(missing)} image(s), e.g. {missing[0]}", path)
-        return cams[[cam_names.index(n) for n in names]], names, None, "file"
+            raise P2VError(f"cameras file has no entry for {len(missing)} of {len(names)} image(s), e.g. {missing[0]}", path)
+        stems = [Path(c).stem for c in cam_names]
+        order = [cam_names.index(n) if n in cam_names else stems.index(Path(n).stem) for n in names]
+        return cams[order], names, None, "file"
     raise P2VError("--poses must be a cameras/transforms JSON file, 'colmap', or a COLMAP model folder", source)
 
 
@@ -114,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     prob, placement = recon.probabilities, recon.placement
     written = save_voxels(prob, placement, out, "reconstruction", args.threshold)
     mesh = volume_to_mesh(prob, placement, level=args.threshold)
-    files = [str(p) for p in (written if isinstance(written, (list, tuple)) else [written])]
+    files = [str(p) for p in written.values()]
     for fmt in formats:
         path = out / f"reconstruction.{fmt}"
         save_mesh(mesh, path)
@@ -128,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
         if points is not None and len(points) and len(mesh.vertices):
             from p2v.metrics import sample_surface
 
-            grid_pts = sim.apply(np.asarray(points))
+            grid_pts = sim.apply_points(np.asarray(points))
             surf = sample_surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), 20000)
             from scipy.spatial import cKDTree
 
