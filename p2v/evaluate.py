@@ -67,11 +67,11 @@ def evaluate(model: nn.Module, route, dataset, cfg: EvalConfig, device: torch.de
 
     from p2v.data.r2n2 import collate
     from p2v.metrics import MetricAccumulator, fscore, iou, upsample_volume
-    from p2v.train import autocast, bf16_supported, to_device
+    from p2v.train import autocast, bf16_supported, to_channels_last, to_device
 
     device = torch.device(device)
     use_bf16 = cfg.bf16 and bf16_supported(device)
-    model.eval().to(device)
+    to_channels_last(model.eval().to(device))
     loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers, collate_fn=collate)
     from p2v.synth import CATEGORIES
 

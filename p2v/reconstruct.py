@@ -29,11 +29,11 @@ class Reconstruction:
 @torch.inference_mode()
 def reconstruct_uncalibrated(model: nn.Module, images: torch.Tensor, chunk: int = 16, device: str | torch.device = "cpu", bf16: bool = True) -> Reconstruction:
     """``images`` (V, 3, 224, 224) preprocessed views of one object → occupancy probabilities."""
-    from p2v.train import autocast, bf16_supported
+    from p2v.train import autocast, bf16_supported, to_channels_last
 
     device = torch.device(device)
     use_bf16 = bf16 and bf16_supported(device)
-    model.eval().to(device)
+    to_channels_last(model.eval().to(device))
     coarse, context = [], []
     with autocast(device, use_bf16):
         for s in range(0, images.shape[0], chunk):

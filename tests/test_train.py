@@ -118,3 +118,39 @@ def test_stage_two_trains_only_fusion_when_frozen(tiny_root, tmp_path):
     assert enc and fus
     assert all(torch.equal(before[k], after[k]) for k in enc)  # frozen, BatchNorm statistics included
     assert any(not torch.equal(before[k], after[k]) for k in fus)
+
+
+def test_sigkill_mid_epoch_then_resume_reaches_the_same_weights(tiny_root, tmp_path):
+    """Training killed with SIGKILL mid-epoch resumes from the last checkpoint and ends with
+    exactly the weights of an uninterrupted run with the same seed."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from p2v.checkpoint import load_state
+
+    def cmd(out: Path) -> list[str]:
+        return [sys.executable, "-m", "p2v.cli", "train", "--data", str(tiny_root), "--out", str(out), "--stage1-epochs", "3", "--stage2-epochs", "0", "--batch-size", "2", "--workers", "0", "--steps-per-epoch", "4", "--seed", "5", "--no-bf16"]
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    subprocess.run(cmd(tmp_path / "straight"), check=True, env=env, capture_output=True, timeout=600)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(cmd(killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 600
+    while not (killed / "last.json").exists():  # the first epoch is committed: we are inside epoch 2
+        assert proc.poll() is None and time.time() < deadline, "training ended before it could be killed"
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert json.loads((killed / "last.json").read_text())["global_epoch"] < 2, "killed too late to test a resume"
+    out = subprocess.run(cmd(killed), check=True, env=env, capture_output=True, text=True, timeout=600)
+    assert "resuming" in out.stdout
+    a, _ = load_state(tmp_path / "straight" / "last")
+    b, _ = load_state(killed / "last")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
