@@ -1,5 +1,63 @@
 """Where poses come from: one camera type (:class:`Cameras`) and every source converted into it."""
 
-from calib.cameras import Cameras, look_at, project_points, r2n2_camera, r2n2_intrinsics
+from calib.align import Sim3, align_cameras, estimate_up, normalize_frame, optical_axes_center, umeyama
+from calib.cameras import (
+    Cameras,
+    look_at,
+    pixel_to_grid_sample_coords,
+    project_points,
+    r2n2_camera,
+    r2n2_cameras,
+    r2n2_intrinsics,
+    unproject_pixels,
+)
+from calib.colmap import ColmapOptions, PoseEstimationError, PoseResult, estimate_poses
+from calib.conversions import (
+    ColmapModel,
+    cameras_from_json_dict,
+    cameras_from_nerf_transforms,
+    cameras_from_reconstruction,
+    cameras_to_json_dict,
+    cameras_to_nerf_transforms,
+    cameras_to_r2n2_metadata,
+    read_cameras_json,
+    read_colmap_model,
+    read_nerf_transforms,
+    write_cameras_json,
+    write_colmap_text,
+    write_nerf_transforms,
+)
 
-__all__ = ["Cameras", "look_at", "project_points", "r2n2_camera", "r2n2_intrinsics"]
+__all__ = [
+    "Cameras",
+    "ColmapModel",
+    "ColmapOptions",
+    "PoseEstimationError",
+    "PoseResult",
+    "Sim3",
+    "align_cameras",
+    "cameras_from_json_dict",
+    "cameras_from_nerf_transforms",
+    "cameras_from_reconstruction",
+    "cameras_to_json_dict",
+    "cameras_to_nerf_transforms",
+    "cameras_to_r2n2_metadata",
+    "estimate_poses",
+    "estimate_up",
+    "look_at",
+    "normalize_frame",
+    "optical_axes_center",
+    "pixel_to_grid_sample_coords",
+    "project_points",
+    "r2n2_camera",
+    "r2n2_cameras",
+    "r2n2_intrinsics",
+    "read_cameras_json",
+    "read_colmap_model",
+    "read_nerf_transforms",
+    "umeyama",
+    "unproject_pixels",
+    "write_cameras_json",
+    "write_colmap_text",
+    "write_nerf_transforms",
+]

@@ -200,3 +200,46 @@ def r2n2_cameras(metadata: np.ndarray, width: int, height: int | None = None) ->
         torch.tensor(np.stack(ts), dtype=torch.float32),
         torch.tensor([[width, height]] * v, dtype=torch.float32),
     )
+
+
+def unproject_pixels(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Lift pixels with camera-frame depth back to world points (the inverse of :func:`project_points`).
+
+    Args:
+        uv: ``(..., N, 2)`` pixel coordinates (corner origin, pixel centres at ``i + 0.5``).
+        depth: ``(..., N)`` camera-frame depth ``z`` (not the distance along the ray).
+        K, R: ``(..., 3, 3)``; t: ``(..., 3)`` (world→camera).
+
+    Returns:
+        ``(..., N, 3)`` world points ``X = Rᵀ (z · K⁻¹ [u, v, 1]ᵀ − t)``. Differentiable in
+        every argument.
+    """
+    if uv.shape[-1] != 2 or depth.shape != uv.shape[:-1]:
+        raise ValueError(f"uv must be (..., N, 2) and depth (..., N), got {tuple(uv.shape)}, {tuple(depth.shape)}")
+    fx, fy = K[..., 0, 0].unsqueeze(-1), K[..., 1, 1].unsqueeze(-1)
+    s, cx, cy = K[..., 0, 1].unsqueeze(-1), K[..., 0, 2].unsqueeze(-1), K[..., 1, 2].unsqueeze(-1)
+    # Invert the upper-triangular K in closed form (skew allowed) instead of a batched inverse.
+    y = (uv[..., 1] - cy) / fy
+    x = (uv[..., 0] - cx - s * y) / fx
+    cam = torch.stack([x * depth, y * depth, depth], dim=-1)
+    return (cam - t.unsqueeze(-2)) @ R
+
+
+def pixel_to_grid_sample_coords(uv: torch.Tensor, width: float | torch.Tensor, height: float | torch.Tensor) -> torch.Tensor:
+    """Pixel coordinates ``(..., 2)`` → normalised ``[-1, 1]`` coordinates for ``grid_sample(align_corners=False)``.
+
+    ``x = 2u/W − 1``, ``y = 2v/H − 1``: the image's left edge (``u = 0``) maps to −1, its
+    right edge (``u = W``) to +1, and the centre of pixel ``i`` (``u = i + 0.5``) to the texel
+    that ``grid_sample(..., align_corners=False)`` reads for column ``i``.
+
+    kornia's ``normalize_pixel_coordinates(p, H, W)`` (``x = 2p/(W−1) − 1``) instead puts
+    pixel centres at integers and pairs with ``align_corners=True``; both sample the same
+    value when ``p = u − 0.5``.
+
+    ``width``/``height`` are numbers or tensors broadcastable to ``uv[..., 0]``.
+    """
+    if uv.shape[-1] != 2:
+        raise ValueError(f"uv must be (..., 2), got {tuple(uv.shape)}")
+    w = torch.as_tensor(width, dtype=uv.dtype, device=uv.device)
+    h = torch.as_tensor(height, dtype=uv.dtype, device=uv.device)
+    return torch.stack([2.0 * uv[..., 0] / w - 1.0, 2.0 * uv[..., 1] / h - 1.0], dim=-1)

@@ -569,13 +569,13 @@ def test_image_folder_source_with_cameras(tmp_path):
     [
         ([_cam_entry("a.png")], r"1 camera entries for 2 images.*no entry for 1 of 2 images \(b\.png\)"),
         ([_cam_entry("a.png"), _cam_entry("b.png"), _cam_entry("c.png")], r"entries name no given image \(c\.png\)"),
-        ([_cam_entry("a.png"), _cam_entry("b.png", t=[0, float("nan"), 1])], r"camera entry 1 \(b\.png\): 't' has NaN"),
-        ([_cam_entry("a.png"), _cam_entry("b.png", R=[[1, 0, 0], [0, 1, 0], [0, 0, -1]])], r"camera entry 1 \(b\.png\): R is not a rotation"),
-        ([_cam_entry("a.png", R=[[1.01, 0, 0], [0, 1, 0], [0, 0, 1]]), _cam_entry("b.png")], r"camera entry 0 \(a\.png\): R is not a rotation"),
-        ([_cam_entry("a.png", K=[[-200, 0, 150], [0, 200, 100], [0, 0, 1]]), _cam_entry("b.png")], r"entry 0 \(a\.png\): focal lengths must be > 0"),
-        ([_cam_entry("a.png", K=[[0, 0, 150], [0, 200, 100], [0, 0, 1]]), _cam_entry("b.png")], r"focal lengths must be > 0"),
-        ([_cam_entry("a.png"), _cam_entry("a.png")], r"camera entry 1 \(a\.png\) repeats entry 0"),
-        ([_cam_entry("a.png", width=0), _cam_entry("b.png")], r"width and height must be > 0"),
+        ([_cam_entry("a.png"), _cam_entry("b.png", t=[0, float("nan"), 1])], r"cameras\[1\] \('b\.png'\): t contains NaN"),
+        ([_cam_entry("a.png"), _cam_entry("b.png", R=[[1, 0, 0], [0, 1, 0], [0, 0, -1]])], r"cameras\[1\] \('b\.png'\): R is a reflection"),
+        ([_cam_entry("a.png", R=[[1.01, 0, 0], [0, 1, 0], [0, 0, 1]]), _cam_entry("b.png")], r"cameras\[0\] \('a\.png'\): R is not a rotation"),
+        ([_cam_entry("a.png", K=[[-200, 0, 150], [0, 200, 100], [0, 0, 1]]), _cam_entry("b.png")], r"cameras\[0\] \('a\.png'\): focal lengths must be positive"),
+        ([_cam_entry("a.png", K=[[0, 0, 150], [0, 200, 100], [0, 0, 1]]), _cam_entry("b.png")], r"focal lengths must be positive"),
+        ([_cam_entry("a.png"), _cam_entry("a.png")], r"cameras\[1\] \('a\.png'\): image name appears twice"),
+        ([_cam_entry("a.png", width=0), _cam_entry("b.png")], r"image size must be positive"),
     ],
 )
 def test_cameras_json_errors(tmp_path, entries, match):

@@ -48,46 +48,23 @@ UNIFORM_MAX_SPREAD = 20.0
 # ---------------------------------------------------------------- cameras.json
 
 
-def _matrix(value: Any, shape: tuple[int, ...], what: str, where: str, path: Path) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise P2VError(f"{where}: '{what}' is not numeric", path) from None
-    if a.shape != shape:
-        raise P2VError(f"{where}: '{what}' must have shape {shape}, got {a.shape}", path)
-    if not np.isfinite(a).all():
-        raise P2VError(f"{where}: '{what}' has NaN or infinite values", path)
-    return a
-
-
 def read_cameras_json(path: str | os.PathLike, image_names: Sequence[str]) -> Cameras:
     """Read ``cameras.json`` and order its entries as ``image_names`` (matched by file name).
 
+    Parsing and validation are :func:`calib.conversions.read_cameras_json`'s (NaN/inf,
+    non-rotation R, non-positive focal or size, duplicates); this adds the matching: an image
+    without entry or an entry without image is a :class:`P2VError` naming both counts.
     Returns cameras at the sizes the file states (``width``, ``height``).
-
-    Raises:
-        P2VError: unreadable JSON; an image without entry, an entry without image, duplicate
-        entries; non-finite values; R not a rotation (``|det R − 1|`` or ``|RᵀR − I|`` over
-        1e-4); focal lengths <= 0; a K whose last row is not (0, 0, 1); sizes <= 0.
     """
+    from calib.conversions import read_cameras_json as read_file
+
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise P2VError("cameras file not found", path) from None
-    except json.JSONDecodeError as e:
-        raise P2VError(f"not valid JSON (line {e.lineno}: {e.msg})", path) from None
-    entries = data.get("cameras") if isinstance(data, dict) else None
-    if not isinstance(entries, list):
-        raise P2VError('expected {"cameras": [{"image", "K", "R", "t", "width", "height"}, ...]}', path)
-    by_name: dict[str, tuple[int, dict]] = {}
-    for i, e in enumerate(entries):
-        if not isinstance(e, dict) or not isinstance(e.get("image"), str):
-            raise P2VError(f"camera entry {i} has no 'image' name", path)
-        name = Path(e["image"].replace("\\", "/")).name
-        if name in by_name:
-            raise P2VError(f"camera entry {i} ({name}) repeats entry {by_name[name][0]}", path)
-        by_name[name] = (i, e)
+    if not path.is_file():
+        raise P2VError("cameras file not found", path)
+    cams, file_names = read_file(path)
+    by_name = {Path(n.replace("\\", "/")).name: i for i, n in enumerate(file_names)}
+    if len(by_name) != len(file_names):
+        raise P2VError("two camera entries name the same image file", path)
     names = [Path(n).name for n in image_names]
     lacking = [n for n in names if n not in by_name]
     extra = sorted(set(by_name) - set(names))
@@ -97,34 +74,8 @@ def read_cameras_json(path: str | os.PathLike, image_names: Sequence[str]) -> Ca
             parts.append(f"no entry for {len(lacking)} of {len(names)} images ({', '.join(lacking[:3])})")
         if extra:
             parts.append(f"{len(extra)} entries name no given image ({', '.join(extra[:3])})")
-        raise P2VError(f"{len(entries)} camera entries for {len(names)} images: " + "; ".join(parts), path)
-    Ks, Rs, ts, sizes = [], [], [], []
-    for n in names:
-        i, e = by_name[n]
-        where = f"camera entry {i} ({n})"
-        K = _matrix(e.get("K"), (3, 3), "K", where, path)
-        R = _matrix(e.get("R"), (3, 3), "R", where, path)
-        t = _matrix(e.get("t"), (3,), "t", where, path)
-        try:
-            w, h = float(e["width"]), float(e["height"])
-        except (KeyError, TypeError, ValueError):
-            raise P2VError(f"{where}: needs numeric 'width' and 'height'", path) from None
-        if not (math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0):
-            raise P2VError(f"{where}: width and height must be > 0, got {w} x {h}", path)
-        if K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise P2VError(f"{where}: focal lengths must be > 0, got fx={K[0, 0]} fy={K[1, 1]}", path)
-        if not np.allclose(K[2], [0, 0, 1], atol=1e-9) or abs(K[1, 0]) > 1e-9:
-            raise P2VError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]", path)
-        det = float(np.linalg.det(R))
-        orth = float(np.abs(R.T @ R - np.eye(3)).max())
-        if abs(det - 1) > 1e-4 or orth > 1e-4:
-            raise P2VError(f"{where}: R is not a rotation (det {det:.6f}, max |RᵀR − I| {orth:.2e})", path)
-        Ks.append(K)
-        Rs.append(R)
-        ts.append(t)
-        sizes.append((w, h))
-    f32 = torch.float32
-    return Cameras(torch.tensor(np.stack(Ks), dtype=f32), torch.tensor(np.stack(Rs), dtype=f32), torch.tensor(np.stack(ts), dtype=f32), torch.tensor(sizes, dtype=f32))
+        raise P2VError(f"{len(file_names)} camera entries for {len(names)} images: " + "; ".join(parts), path)
+    return cams[[by_name[n] for n in names]]
 
 
 def match_image_sizes(cams: Cameras, sizes: Sequence[tuple[int, int]], names: Sequence[str], path: str | os.PathLike | None = None) -> Cameras:

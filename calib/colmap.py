@@ -1,0 +1,509 @@
+"""Camera poses from images by structure from motion (COLMAP through pycolmap).
+
+The pipeline (:func:`estimate_poses`) is COLMAP's, tuned for what this project feeds it:
+8–24 views of one object, all from the same camera, the object on a transparent or uniform
+background (FACTS §5):
+
+1. SIFT extraction with one shared camera (``CameraMode.SINGLE``; SIMPLE_PINHOLE or
+   SIMPLE_RADIAL, or fixed known intrinsics), affine-shape estimation and domain-size
+   pooling (more repeatable features under the large viewpoint changes between views), up
+   to 16k features; the alpha channel of RGBA images, slightly eroded, becomes COLMAP's
+   feature mask so that no keypoint sits on the background or straddles the silhouette.
+2. Exhaustive matching (every pair: there are at most a few hundred) with guided matching.
+3. Incremental mapping into one model with thresholds loosened for few views
+   (``init_min_num_inliers=30``, ``abs_pose_min_num_inliers=15``, ``init_min_tri_angle=4°``).
+
+Views that do not register are reported as dropped; fewer than two registered views raise
+:class:`PoseEstimationError`, which callers catch to fall back to the uncalibrated route.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from calib.cameras import Cameras
+from calib.conversions import cameras_from_reconstruction, cameras_to_json_dict
+from p2v.errors import P2VError
+from p2v.io import write_json
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+class PoseEstimationError(P2VError):
+    """SfM could not register enough views; ``report`` holds the counts that say why."""
+
+    def __init__(self, message: str, report: dict | None = None):
+        super().__init__(message)
+        self.report = report or {}
+
+
+@dataclass
+class ColmapOptions:
+    """Settings of :func:`estimate_poses` (defaults: FACTS §5, tuned on procedural objects).
+
+    Attributes:
+        camera_model: COLMAP model of the one shared camera when intrinsics are unknown
+            (``SIMPLE_PINHOLE`` or ``SIMPLE_RADIAL``).
+        intrinsics: known K ``(3, 3)`` in pixels for images of ``intrinsics_size``
+            (width, height); rescaled if the images have another size. Fixed during
+            mapping unless ``refine_intrinsics``.
+        use_masks: turn the alpha channel of RGBA images into feature masks.
+        mask_erode_px: erode the alpha mask by this many pixels (drops silhouette keypoints,
+            whose descriptors see the background and do not match across views).
+        background: grey level the transparent background is composited onto.
+        enhance_contrast: equalise local contrast (CLAHE) before feature extraction.
+        grey: how SIFT's grey image is made: ``"luminance"`` (COLMAP's) or ``"pca"`` (the
+            objects' principal colour axis, shared by all views: keeps hue-only contrast).
+        max_num_features, estimate_affine_shape, domain_size_pooling, peak_threshold: SIFT.
+        guided_matching, max_num_matches: matching.
+        init_min_num_inliers, abs_pose_min_num_inliers, init_min_tri_angle, min_model_size,
+        abs_pose_max_error, filter_max_reproj_error: incremental mapper thresholds.
+        mapper_trials: incremental mapping runs from different seeds (the best model is
+            kept; it stops early once two runs agree), plus one with looser initialisation
+            if views remain unregistered.
+        num_threads: −1 for all cores. seed: COLMAP's random seed (for repeatable runs).
+        keep_database: also write COLMAP's ``database.db`` into the output folder.
+        verbose: let COLMAP log to stderr.
+    """
+
+    camera_model: str = "SIMPLE_RADIAL"
+    intrinsics: np.ndarray | None = None
+    intrinsics_size: tuple[int, int] | None = None
+    refine_intrinsics: bool = False
+    use_masks: bool = True
+    mask_erode_px: int = 2
+    background: int = 128
+    enhance_contrast: bool = False
+    grey: str = "pca"
+    max_num_features: int = 16384
+    estimate_affine_shape: bool = True
+    domain_size_pooling: bool = True
+    peak_threshold: float = 0.002
+    guided_matching: bool = True
+    max_num_matches: int = 32768
+    init_min_num_inliers: int = 30
+    abs_pose_min_num_inliers: int = 15
+    init_min_tri_angle: float = 4.0
+    min_model_size: int = 2
+    abs_pose_max_error: float = 12.0
+    filter_max_reproj_error: float = 4.0
+    mapper_trials: int = 3
+    num_threads: int = -1
+    seed: int = 0
+    keep_database: bool = False
+    verbose: bool = False
+
+
+@dataclass
+class PoseResult:
+    """What :func:`estimate_poses` found.
+
+    Attributes:
+        cameras: cameras of the registered images ``(V,)``, in input order, in the SfM
+            world (known up to a similarity: see :mod:`calib.align`).
+        registered: names of the registered images (input order); dropped: the others.
+        report: the dict written to ``report.json``.
+        reconstruction: the ``pycolmap.Reconstruction``.
+        points: sparse 3D points ``(P, 3)`` float64, SfM world.
+        out_dir: where the outputs were written (None if not written).
+    """
+
+    cameras: Cameras
+    registered: list[str]
+    dropped: list[str]
+    report: dict
+    reconstruction: Any
+    points: np.ndarray
+    out_dir: Path | None = None
+    image_paths: list[Path] = field(default_factory=list)
+
+
+def collect_images(inputs: Sequence[str | os.PathLike]) -> list[Path]:
+    """Expand files and folders (their images, sorted by name) into a list of image paths."""
+    out: list[Path] = []
+    for x in inputs:
+        p = Path(x)
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES and not q.name.startswith("."))
+            if not found:
+                raise P2VError("folder contains no images", p)
+            out.extend(found)
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise P2VError("no such file or folder", p)
+    return out
+
+
+def _prepare_images(images: Sequence[Path], work: Path, options: ColmapOptions) -> tuple[list[str], tuple[int, int], bool]:
+    """Copy the images as RGB PNGs into ``work/images`` and their alpha masks into ``work/masks``.
+
+    Returns the COLMAP image names (input basenames), the common size and whether masks
+    were written. Raises :class:`P2VError` for unreadable images, duplicate names or mixed
+    sizes (one shared camera needs one size).
+    """
+    from PIL import Image
+    from scipy import ndimage
+
+    (work / "images").mkdir(parents=True)
+    names: list[str] = []
+    size = None
+    any_mask = False
+    masks: list[np.ndarray | None] = []
+    rgbs: list[np.ndarray] = []
+    for path in images:
+        try:
+            with Image.open(path) as im:
+                im.load()
+                mode = im.mode
+                arr = np.asarray(im.convert("RGBA") if mode in ("RGBA", "LA", "PA") or "transparency" in im.info else im.convert("RGB"))
+        except (OSError, ValueError) as e:
+            raise P2VError(f"cannot read image ({e})", path) from None
+        name = Path(path).stem + ".png"
+        if name in names:
+            raise P2VError(f"two input images are both named {Path(path).stem!r}; rename one", path)
+        h, w = arr.shape[:2]
+        if size is None:
+            size = (w, h)
+        elif size != (w, h):
+            raise P2VError(f"image is {w}×{h} but the first image is {size[0]}×{size[1]}; all views must share one camera and size", path)
+        mask = None
+        if arr.shape[2] == 4:
+            alpha = arr[..., 3] > 127
+            if options.use_masks and not alpha.all():
+                mask = ndimage.binary_erosion(alpha, iterations=options.mask_erode_px) if options.mask_erode_px > 0 else alpha
+                any_mask = True
+            a = arr[..., 3:4].astype(np.float32) / 255.0
+            rgb = (arr[..., :3].astype(np.float32) * a + options.background * (1.0 - a)).round().astype(np.uint8)
+        else:
+            rgb = arr
+        if options.enhance_contrast:
+            rgb = _clahe(rgb)
+        rgbs.append(rgb)
+        names.append(name)
+        masks.append(mask)
+    if options.grey == "pca":
+        rgbs = _pca_grey(rgbs, masks)
+    for name, rgb in zip(names, rgbs):
+        Image.fromarray(rgb).save(work / "images" / name)
+    if any_mask:
+        (work / "masks").mkdir()
+        for name, mask in zip(names, masks):
+            m = np.full((size[1], size[0]), 255, np.uint8) if mask is None else (mask * 255).astype(np.uint8)
+            # COLMAP looks for <mask_path>/<image name>.png; black pixels get no features.
+            Image.fromarray(m).save(work / "masks" / f"{name}.png")
+    return names, size, any_mask
+
+
+def _pca_grey(rgbs: list[np.ndarray], masks: list[np.ndarray | None]) -> list[np.ndarray]:
+    """Grey images along the principal colour axis of the object, shared by all views.
+
+    SIFT sees luminance only, and textures whose colours differ in hue more than in
+    lightness (red on green) look flat to it. Projecting every pixel onto the direction of
+    largest colour variance, one direction for all views so that a surface point gets the
+    same grey in each, keeps that contrast. Returns ``(H, W) uint8`` images.
+    """
+    samples = np.concatenate([(rgb[m] if m is not None else rgb.reshape(-1, 3))[::7] for rgb, m in zip(rgbs, masks)]).astype(np.float64)
+    mean = samples.mean(0)
+    _, _, vt = np.linalg.svd(samples - mean, full_matrices=False)
+    axis = vt[0] * np.sign(vt[0].sum() or 1.0)  # brighter colours stay brighter
+    std = float(((samples - mean) @ axis).std()) or 1.0
+    return [np.clip(128.0 + ((rgb.astype(np.float64) - mean) @ axis) * (48.0 / std), 0, 255).astype(np.uint8) for rgb in rgbs]
+
+
+def _clahe(rgb: np.ndarray) -> np.ndarray:
+    """Local contrast equalisation (CLAHE on the L channel of Lab) of ``(H, W, 3) uint8``.
+
+    SIFT's detection threshold is absolute, so a weakly textured surface yields few
+    keypoints; equalising contrast tile by tile lifts its texture above the threshold.
+    """
+    import cv2
+
+    lab = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2LAB)
+    lab[..., 0] = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(lab[..., 0])
+    return cv2.cvtColor(lab, cv2.COLOR_LAB2RGB)
+
+
+def _known_camera(options: ColmapOptions, size: tuple[int, int]) -> tuple[str, str] | None:
+    """``(model, "params")`` for COLMAP's reader when intrinsics are known, else None."""
+    if options.intrinsics is None:
+        return None
+    K = np.asarray(options.intrinsics, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise P2VError(f"known intrinsics must be a finite 3×3 K with positive focal lengths, got {K.tolist()}")
+    if options.intrinsics_size is not None and tuple(options.intrinsics_size) != tuple(size):
+        sx, sy = size[0] / options.intrinsics_size[0], size[1] / options.intrinsics_size[1]
+        K = np.diag([sx, sy, 1.0]) @ K
+    fx, fy, cx, cy = (float(x) for x in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    if abs(fx - fy) <= 1e-9 * fx:
+        return "SIMPLE_PINHOLE", f"{fx!r},{cx!r},{cy!r}"
+    return "PINHOLE", f"{fx!r},{fy!r},{cx!r},{cy!r}"
+
+
+def _plausible_focal(rec, size: tuple[int, int]) -> bool:
+    """False for the degenerate two-view solutions whose focal length ran away (f ≫ image size)."""
+    f = float(next(iter(rec.cameras.values())).mean_focal_length())
+    return 0.2 <= f / max(size) <= 5.0
+
+
+def _map(db_path: Path, work: Path, options: ColmapOptions, known: bool, n_images: int, size: tuple[int, int]):
+    """Incremental mapping from several random starts; the best model wins.
+
+    With few views the initial pair decides everything, and on repetitive textures some
+    starts converge to a wrong, self-consistent model whose mean reprojection error is
+    clearly higher (≈0.75 px against ≈0.58 px for the right one on the procedural objects)
+    while registering just as many views. Mapping is cheap next to feature extraction, so
+    up to ``mapper_trials`` seeds are run (stopping once two complete models agree within
+    0.5°), plus one with looser initialisation thresholds if views remain unregistered. Returns ``(best reconstruction or None, trials)``; the best has
+    a plausible focal length, then the most registered views, then the lowest mean
+    reprojection error.
+    """
+    import pycolmap
+
+    n_trials = max(1, options.mapper_trials)
+    schedule = [(options.init_min_num_inliers, options.init_min_tri_angle, options.seed + k) for k in range(n_trials)]
+    schedule.append((max(15, options.init_min_num_inliers // 2), options.init_min_tri_angle / 2, options.seed + n_trials))
+    best, best_key, trials, complete = None, None, [], []
+    for k, (init_inliers, init_angle, seed) in enumerate(schedule):
+        pipe = pycolmap.IncrementalPipelineOptions()
+        pipe.multiple_models = False
+        pipe.min_model_size = options.min_model_size
+        pipe.num_threads = options.num_threads
+        pipe.random_seed = seed
+        pipe.extract_colors = True
+        m = pipe.mapper
+        m.init_min_num_inliers = init_inliers
+        m.init_min_tri_angle = init_angle
+        m.abs_pose_min_num_inliers = options.abs_pose_min_num_inliers
+        m.abs_pose_max_error = options.abs_pose_max_error
+        m.filter_max_reproj_error = options.filter_max_reproj_error
+        m.random_seed = seed
+        if known and not options.refine_intrinsics:
+            pipe.ba_refine_focal_length = False
+            pipe.ba_refine_extra_params = False
+            pipe.ba_refine_principal_point = False
+            m.abs_pose_refine_focal_length = False
+            m.abs_pose_refine_extra_params = False
+        pipe.mapper = m
+        out = work / f"sparse{k}"
+        out.mkdir()
+        pycolmap.set_random_seed(seed)
+        recs = pycolmap.incremental_mapping(db_path, work / "images", out, options=pipe)
+        for rec in recs.values():
+            n = rec.num_reg_images()
+            plausible = _plausible_focal(rec, size) if n else False
+            err = float(rec.compute_mean_reprojection_error()) if n else float("inf")
+            trials.append({"seed": seed, "init_min_num_inliers": init_inliers, "init_min_tri_angle": init_angle, "registered": n, "plausible_focal": plausible, "mean_reprojection_error": err})
+            key = (plausible, n, -err)
+            if n >= 2 and (best_key is None or key > best_key):
+                best, best_key = rec, key
+            if plausible and n == n_images:
+                complete.append(rec)
+        if len(complete) >= 2 and _models_agree(complete[-1], complete[-2]):
+            break  # two independent starts found the same complete model: no need for more
+        if k == n_trials - 1 and best is not None and best_key[0] and best_key[1] == n_images:
+            break  # the looser last trial is only for incomplete models
+    return best, trials
+
+
+def _models_agree(a, b, max_deg: float = 0.5) -> bool:
+    """Whether two complete reconstructions give the same cameras up to a similarity."""
+    from calib.align import align_cameras
+
+    ca, na = cameras_from_reconstruction(a, dtype=torch.float64)
+    cb, nb = cameras_from_reconstruction(b, dtype=torch.float64)
+    if sorted(na) != sorted(nb) or len(na) < 3:
+        return False
+    cb = cb[torch.tensor([nb.index(x) for x in na])]
+    try:
+        _, _, err = align_cameras(ca, cb)
+    except ValueError:
+        return False
+    return err["max_rotation_deg"] < max_deg
+
+
+def _database_stats(db_path: Path, names: list[str]) -> dict:
+    """Per-image keypoint counts and verified-pair inlier counts from COLMAP's database."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        images = {im.image_id: im.name for im in db.read_all_images()}
+        features = {images[i]: int(db.num_keypoints_for_image(i)) for i in images}
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+        pairs = []
+        for pid, n in zip(pair_ids, inliers):
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            pairs.append((images.get(a, str(a)), images.get(b, str(b)), int(n)))
+    finally:
+        db.close()
+    verified = [p for p in pairs if p[2] > 0]
+    per_image_matches = {n: 0 for n in names}
+    for a, b, n in verified:
+        per_image_matches[a] = per_image_matches.get(a, 0) + n
+        per_image_matches[b] = per_image_matches.get(b, 0) + n
+    return {
+        "features": {n: features.get(n, 0) for n in names},
+        "verified_pairs": len(verified),
+        "total_pairs": len(names) * (len(names) - 1) // 2,
+        "inlier_matches": int(sum(p[2] for p in verified)),
+        "inlier_matches_per_image": per_image_matches,
+    }
+
+
+def _publish(staging: Path, out_dir: Path) -> None:
+    """Move the finished outputs from ``staging`` into ``out_dir``, each by a rename."""
+    if not out_dir.exists():
+        os.replace(staging, out_dir)
+        return
+    for item in staging.iterdir():
+        dest = out_dir / item.name
+        if item.is_dir() and dest.exists():
+            old = out_dir / f".{item.name}.old-{os.getpid()}"
+            os.replace(dest, old)
+            os.replace(item, dest)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(item, dest)
+    shutil.rmtree(staging, ignore_errors=True)
+
+
+def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLike | None, options: ColmapOptions | None = None) -> PoseResult:
+    """Estimate the cameras of ``images`` (one object, one camera) by incremental SfM.
+
+    Args:
+        images: image files (RGB or RGBA; all the same size).
+        out_dir: where to write ``sparse/`` (COLMAP text model), ``cameras.json`` (project
+            convention, registered images) and ``report.json``; everything is built in a
+            temporary folder and renamed into place. None: write nothing.
+        options: :class:`ColmapOptions`.
+
+    Returns:
+        :class:`PoseResult` for the registered views.
+
+    Raises:
+        PoseEstimationError: fewer than 2 views registered (the message gives the feature and
+            match counts); P2VError: unreadable input.
+    """
+    import pycolmap
+
+    options = options or ColmapOptions()
+    images = [Path(p) for p in images]
+    if len(images) < 2:
+        raise PoseEstimationError(f"structure from motion needs at least 2 images, got {len(images)}", {"registered": [], "dropped": [p.name for p in images]})
+    if options.camera_model not in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "PINHOLE", "RADIAL", "OPENCV"):
+        raise P2VError(f"unsupported camera model {options.camera_model!r} (use SIMPLE_PINHOLE or SIMPLE_RADIAL)")
+    t0 = time.perf_counter()
+    times: dict[str, float] = {}
+    if not options.verbose:
+        pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING chatter is not for users
+    pycolmap.set_random_seed(options.seed)
+    parent = Path(out_dir).parent if out_dir is not None else None
+    if parent is not None:
+        parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="p2v-colmap-") as tmp:
+        work = Path(tmp)
+        names, size, has_masks = _prepare_images(images, work, options)
+        name_to_path = dict(zip(names, images))
+        db_path = work / "database.db"
+
+        reader = pycolmap.ImageReaderOptions()
+        known = _known_camera(options, size)
+        reader.camera_model, reader.camera_params = known if known else (options.camera_model, "")
+        if has_masks:
+            reader.mask_path = str(work / "masks")
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = options.num_threads
+        extraction.max_image_size = max(size)
+        sift = extraction.sift
+        sift.max_num_features = options.max_num_features
+        sift.estimate_affine_shape = options.estimate_affine_shape
+        sift.domain_size_pooling = options.domain_size_pooling
+        sift.peak_threshold = options.peak_threshold
+        pycolmap.extract_features(db_path, work / "images", image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+        times["extract"] = time.perf_counter() - t0
+
+        t1 = time.perf_counter()
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = options.num_threads
+        matching.guided_matching = options.guided_matching
+        matching.max_num_matches = options.max_num_matches
+        pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
+        times["match"] = time.perf_counter() - t1
+
+        t2 = time.perf_counter()
+        rec, trials = _map(db_path, work, options, known is not None, len(names), size)
+        times["map"] = time.perf_counter() - t2
+
+        stats = _database_stats(db_path, names)
+        n_reg = rec.num_reg_images() if rec is not None else 0
+        report: dict[str, Any] = {
+            "images": names,
+            "image_size": list(size),
+            "masks": has_masks,
+            "camera": known[0] if known else options.camera_model,
+            "known_intrinsics": known is not None,
+            "mapper_trials": trials,
+            **stats,
+        }
+        if n_reg < 2:
+            feats = list(stats["features"].values())
+            report.update(registered=[], dropped=names, seconds=time.perf_counter() - t0, timings=times)
+            raise PoseEstimationError(
+                f"structure from motion registered {n_reg} of {len(names)} views (need 2): "
+                f"features per image median {int(np.median(feats))} (min {min(feats)}), "
+                f"{stats['verified_pairs']} of {stats['total_pairs']} image pairs verified with {stats['inlier_matches']} inlier matches; "
+                "the object probably has too little texture, or the views overlap too little",
+                report,
+            )
+
+        cams, reg_names = cameras_from_reconstruction(rec, dtype=torch.float64)
+        order = sorted(range(len(reg_names)), key=lambda i: names.index(reg_names[i]))
+        cams = cams[torch.tensor(order, dtype=torch.long)]
+        reg_names = [reg_names[i] for i in order]
+        dropped = [n for n in names if n not in reg_names]
+        points = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+        cam = next(iter(rec.cameras.values()))
+        report.update(
+            registered=reg_names,
+            dropped=dropped,
+            num_registered=len(reg_names),
+            num_points=int(rec.num_points3D()),
+            mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
+            mean_track_length=float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
+            camera_params={"model": cam.model.name, "params": [float(x) for x in cam.params], "width": int(cam.width), "height": int(cam.height)},
+            options={k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(options).items()},
+            timings=times,
+        )
+
+        written = None
+        if out_dir is not None:
+            out_dir = Path(out_dir)
+            staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+            try:
+                (staging / "sparse").mkdir()
+                rec.write_text(str(staging / "sparse"))
+                write_json(staging / "cameras.json", cameras_to_json_dict(cams, reg_names))
+                if options.keep_database:
+                    shutil.copy2(db_path, staging / "database.db")
+                report["seconds"] = time.perf_counter() - t0
+                write_json(staging / "report.json", report)
+                _publish(staging, out_dir)
+            except BaseException:
+                shutil.rmtree(staging, ignore_errors=True)
+                raise
+            written = out_dir
+        report["seconds"] = time.perf_counter() - t0
+    return PoseResult(cams.to(torch.float32), reg_names, dropped, report, rec, points, written, [name_to_path[n] for n in reg_names])
+

@@ -1,0 +1,90 @@
+"""``p2v poses IMAGE_OR_DIR... --out DIR``: camera poses of an object's views by COLMAP."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "poses",
+        help="estimate camera poses of an object's views with COLMAP (structure from motion)",
+        description="Estimate the camera of every view (one shared camera) by SIFT, exhaustive matching and incremental "
+        "mapping (pycolmap). Writes DIR/sparse/ (COLMAP text model), DIR/cameras.json (registered views, project "
+        "convention) and DIR/report.json (registered and dropped views, reprojection error, points, seconds).",
+    )
+    p.add_argument("images", nargs="+", metavar="IMAGE_OR_DIR", help="image files or folders of images (RGBA: the alpha channel masks the features)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL"], help="model of the shared camera when intrinsics are unknown (default: %(default)s)")
+    p.add_argument("--intrinsics", metavar="CAMERAS_JSON", help="known intrinsics: a cameras.json whose first camera's K and size are used (and kept fixed)")
+    p.add_argument("--no-masks", action="store_true", help="ignore the alpha channel (extract features everywhere)")
+    p.add_argument("--reference", metavar="CAMERAS_JSON", help="reference cameras (matched by image name): print and write rotation and centre errors after a Sim(3) alignment")
+    p.add_argument("--max-features", type=int, default=16384, help="SIFT features per image (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="COLMAP random seed (default: %(default)s)")
+    p.add_argument("--verbose", action="store_true", help="show COLMAP's log")
+    p.set_defaults(func=run)
+
+
+def _match_reference(est, names: list[str], ref, ref_names: list[str], path: str):
+    """Reference cameras for the estimated names (matched by file stem, as COLMAP names are ``<stem>.png``)."""
+    from pathlib import Path
+
+    import torch
+
+    from p2v.errors import P2VError
+
+    index = {Path(n).stem: i for i, n in enumerate(ref_names)}
+    missing = [n for n in names if Path(n).stem not in index]
+    if missing:
+        raise P2VError(f"no reference camera for {', '.join(missing[:3])}{' …' if len(missing) > 3 else ''}", path)
+    return ref[torch.tensor([index[Path(n).stem] for n in names], dtype=torch.long)]
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import torch
+
+    from calib.align import align_cameras
+    from calib.colmap import ColmapOptions, collect_images, estimate_poses
+    from calib.conversions import read_cameras_json
+    from p2v.errors import P2VError
+    from p2v.io import write_json
+
+    images = collect_images(args.images)
+    options = ColmapOptions(camera_model=args.camera_model, use_masks=not args.no_masks, max_num_features=args.max_features, seed=args.seed, verbose=args.verbose)
+    if args.intrinsics:
+        cams, _ = read_cameras_json(args.intrinsics, dtype=torch.float64)
+        if len(cams) == 0:
+            raise P2VError("contains no cameras", args.intrinsics)
+        options.intrinsics = cams.K[0].numpy()
+        options.intrinsics_size = (int(cams.size[0, 0]), int(cams.size[0, 1]))
+    ref = None
+    if args.reference:
+        ref, ref_names = read_cameras_json(args.reference, dtype=torch.float64)
+
+    result = estimate_poses(images, Path(args.out), options)
+    stale = Path(args.out) / "evaluation.json"
+    if ref is None and stale.exists():
+        stale.unlink()  # from an earlier run with --reference; it no longer describes these cameras
+    rep = result.report
+    print(f"registered {len(result.registered)} of {len(images)} views, {rep['num_points']} points, "
+          f"mean reprojection error {rep['mean_reprojection_error']:.3f} px, {rep['seconds']:.1f} s")
+    if result.dropped:
+        print(f"dropped: {', '.join(result.dropped)}")
+    cam = rep["camera_params"]
+    print(f"camera {cam['model']} {cam['width']}×{cam['height']}: {', '.join(f'{x:.4g}' for x in cam['params'])}")
+
+    if ref is not None:
+        ref_sel = _match_reference(result.cameras, result.registered, ref, ref_names, args.reference)
+        if len(result.registered) < 3:
+            print("evaluation needs at least 3 registered views; skipped")
+        else:
+            _, sim, errors = align_cameras(result.cameras.to(torch.float64), ref_sel)
+            errors = {"images": result.registered, "sim3": sim.to_dict(), **errors}
+            write_json(Path(args.out) / "evaluation.json", errors)
+            print(f"after Sim(3) alignment: rotation error median {errors['median_rotation_deg']:.3f}° (max {errors['max_rotation_deg']:.3f}°), "
+                  f"centre error median {errors['median_center_pct']:.3f} % of the camera distance (max {errors['max_center_pct']:.3f} %), "
+                  f"focal error median {errors['median_focal_pct']:.2f} %")
+    print(f"wrote {args.out}/sparse, cameras.json, report.json{', evaluation.json' if ref is not None and len(result.registered) >= 3 else ''}")
+    return 0
