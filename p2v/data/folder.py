@@ -23,8 +23,6 @@ Entries are matched to images by file name; every image needs exactly one entry.
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import warnings
 from pathlib import Path
