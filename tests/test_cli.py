@@ -116,3 +116,26 @@ def test_compare_writes_table_json_and_plot(checkpoints, tmp_path, capsys):
     assert result["routes"]["calibrated-colmap"]["1"]["failed_poses"] == 1  # one view: no poses, fallback scored
     assert (out / "compare.png").stat().st_size > 1000 and (out / "compare.md").read_text().count("|") > 10
     assert "uncalibrated" in capsys.readouterr().out
+
+
+def test_many_views_are_chunked_and_fused_exactly():
+    """200 views go through encoder/decoder at most `chunk` at a time (bounded memory) and the
+    fusion over all coarse volumes equals the one-batch forward."""
+    import torch
+
+    from p2v.models import build_model
+    from p2v.reconstruct import reconstruct_uncalibrated
+
+    torch.manual_seed(0)
+    model = build_model("F", 32).eval()
+    seen: list[int] = []
+    model.encoder.register_forward_hook(lambda m, i, o: seen.append(i[0].shape[0]))
+    views = torch.randn(200, 3, 224, 224)
+    rec = reconstruct_uncalibrated(model, views, chunk=16, bf16=False)
+    assert max(seen) <= 16 and sum(seen) == 200
+    small = views[:24]
+    chunked = reconstruct_uncalibrated(model, small, chunk=5, bf16=False).probabilities
+    with torch.inference_mode():
+        whole = model(small[None]).volume[0].numpy()
+    assert rec.probabilities.shape == (32, 32, 32)
+    assert np.abs(chunked - whole).max() <= 1e-5

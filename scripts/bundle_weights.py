@@ -1,0 +1,50 @@
+"""Turn a training checkpoint into the weights shipped in the package (fp16 safetensors + JSON).
+
+    python scripts/bundle_weights.py runs/f32/best --route uncalibrated --eval eval/f32/eval.json
+    python scripts/bundle_weights.py runs/lsm/best --route calibrated --eval compare/compare.json
+
+The metadata keeps the model config, the training config, the training data (its hash and
+seed) and the test IoU the evaluation measured, so a user can see what the default is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoint")
+    ap.add_argument("--route", required=True, choices=["uncalibrated", "calibrated"])
+    ap.add_argument("--test-iou", type=json.loads, default=None, help='JSON {"views": iou}, e.g. \'{"1": 0.41}\'')
+    ap.add_argument("--note", default="")
+    args = ap.parse_args()
+
+    from p2v.checkpoint import BUNDLED, WEIGHTS_DIR, load_checkpoint, save_checkpoint
+
+    model, meta = load_checkpoint(args.checkpoint)
+    if meta["route"] != args.route:
+        raise SystemExit(f"checkpoint is of the {meta['route']} route, not {args.route}")
+    train_cfg = meta.get("train_config", {})
+    out = {
+        "route": meta["route"],
+        "name": BUNDLED[args.route],
+        "model_config": meta["model_config"],
+        "train_config": train_cfg,
+        "training_data": {"preset": "p2v render --preset r2n2", "data_set_hash": meta.get("dataset_hash"), "seed": meta.get("seed"), "epoch": meta.get("global_epoch")},
+        "metrics": {"val_iou@0.3": meta.get("metrics", {}).get("val_iou@0.3"), "test_iou@0.3": args.test_iou},
+        "note": args.note,
+        "dtype": "float16",
+    }
+    stem = WEIGHTS_DIR / BUNDLED[args.route]
+    save_checkpoint(stem, model, out, dtype=torch.float16)
+    size = stem.with_suffix(".safetensors").stat().st_size
+    print(f"wrote {stem}.safetensors ({size / 1e6:.1f} MB) and {stem}.json")
+
+
+if __name__ == "__main__":
+    main()
