@@ -101,6 +101,11 @@ def compare(cfg: CompareConfig, progress: bool = True) -> dict[str, Any]:
     cal = cal_meta = None
     if any(r.startswith("calibrated") for r in cfg.routes):
         cal, cal_meta = load_checkpoint(resolve_model(cfg.calibrated_model, "calibrated"))
+    from p2v.train import to_channels_last
+
+    to_channels_last(uncal)
+    if cal is not None:
+        to_channels_last(cal)
     resolution = uncal_meta["model_config"]["resolution"]
     pre = Preprocess(train=False)
     ds = R2N2Dataset(cfg.data, split=cfg.subset, n_views=views[-1], resolution=resolution, split_file=cfg.split_file, categories=cfg.categories, preprocess=pre, random_views=False, max_objects_per_category=cfg.max_objects_per_category)

@@ -9,6 +9,14 @@ import tempfile
 from pathlib import Path
 from typing import IO, Any, Iterator
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+def _default_mode(fd_or_path) -> None:
+    """mkstemp creates 0600 files; give results the mode an ordinary open() would (0666 & ~umask)."""
+    os.chmod(fd_or_path, 0o666 & ~_UMASK)
+
 
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
@@ -19,6 +27,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    _default_mode(tmp)
     try:
         with os.fdopen(fd, mode) as f:
             yield f
@@ -42,6 +51,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
     os.close(fd)
+    _default_mode(tmp)
     try:
         yield Path(tmp)
         os.replace(tmp, path)

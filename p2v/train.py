@@ -70,6 +70,8 @@ class TrainConfig:
     val_every: int = 1
     max_objects_per_category: int | None = None
     cache_images: bool = True
+    augment: bool = True  # the official training augmentation (off: test-time preprocessing, random views still)
+    checkpoint_every: int = 1  # epochs between "last" checkpoints (always at the end of a stage)
     steps_per_epoch: int | None = None  # cap (tests, quick runs)
     resume: bool = True
     init_from: str | None = None  # start from another run's weights (e.g. stage 1 shared by several fusions)
@@ -221,7 +223,7 @@ def init_from_checkpoint(model: nn.Module, stem: str, verbose: bool = True) -> l
 # ----------------------------------------------------------------------------- datasets
 
 
-def make_dataset(cfg: TrainConfig, split: str, n_views: int, train: bool):
+def make_dataset(cfg: TrainConfig, split: str, n_views: int, train: bool, augment: bool = True):
     from p2v.data.augment import Preprocess
     from p2v.data.r2n2 import R2N2Dataset
 
@@ -232,7 +234,7 @@ def make_dataset(cfg: TrainConfig, split: str, n_views: int, train: bool):
         resolution=cfg.resolution,
         split_file=cfg.split_file,
         categories=cfg.categories,
-        preprocess=Preprocess(train=train),
+        preprocess=Preprocess(train=train and augment),
         random_views=train,
         max_objects_per_category=cfg.max_objects_per_category,
         cache_images=cfg.cache_images,
@@ -324,7 +326,7 @@ def train(cfg: TrainConfig, device: str | torch.device | None = None, progress: 
         to_channels_last(model)
 
     max_views = max(s.max_views for s in cfg.stages)
-    train_set = make_dataset(cfg, "train", max_views, train=True)
+    train_set = make_dataset(cfg, "train", max_views, train=True, augment=cfg.augment)
     val_views_all = cfg.val_views or max_views
     try:
         val_set = make_dataset(cfg, "val", val_views_all, train=False)
@@ -451,7 +453,8 @@ def train(cfg: TrainConfig, device: str | torch.device | None = None, progress: 
                     "best_val_iou": best_iou,
                     "best_epoch": best_epoch,
                 }
-                save_training_state(out, global_epoch, _unwrap(model), meta, {"optimizer": opt.state_dict(), "scheduler": sched.state_dict()})
+                if (epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == stage.epochs:
+                    save_training_state(out, global_epoch, _unwrap(model), meta, {"optimizer": opt.state_dict(), "scheduler": sched.state_dict()})
                 if is_best:
                     save_checkpoint(out / "best", _unwrap(model), meta)
             global_epoch += 1

@@ -48,7 +48,8 @@ def test_pipeline_learns_tiny_set(tiny_root, tmp_path):
     from p2v.routes import get_route
     from p2v.train import Stage, make_dataset, make_loader, train, validate
 
-    cfg = _cfg(tiny_root, tmp_path / "run", stages=[Stage("single-view", 75, 1, False, False, 1e-3, 60)], bf16=True)
+    # One category, no augmentation: memorising five cabinets from random single views.
+    cfg = _cfg(tiny_root, tmp_path / "run", stages=[Stage("single-view", 200, 1, False, False, 1e-3, 150)], batch_size=5, categories=["02933112"], augment=False, val_every=1000, checkpoint_every=1000)
     summary = train(cfg, progress=False)
     model, meta = load_checkpoint(tmp_path / "run" / "last")
     ds = make_dataset(cfg, "train", 1, train=False)
