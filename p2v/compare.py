@@ -220,8 +220,5 @@ def compare(cfg: CompareConfig, progress: bool = True) -> dict[str, Any]:
 
 def pre_crop(pre) -> tuple[float, float, float, float]:
     """The (left, top, width, height) crop the test preprocessing applies to a 137² R2N2 render."""
-    box = getattr(pre, "crop_box", None)
-    if callable(box):
-        return tuple(box(137, 137))
-    c = (137 - 128) / 2
-    return (c, c, 128.0, 128.0)
+    b = pre.crop_box(137, 137)
+    return (float(b.left), float(b.top), float(b.width), float(b.height))
