@@ -11,7 +11,8 @@ Routes:
   reference-free normalisation (what real use can do); the prediction is then resampled into
   the data set's frame for scoring through the similarity between the two camera sets.
 
-When COLMAP registers fewer than two of the n views (always at n = 1), the object is counted
+When COLMAP registers fewer than three of the n views (always at n = 1 and 2: the Sim(3)
+alignment and the scoring similarity need three camera centres), the object is counted
 in ``failed_poses`` and scored by the fallback, the uncalibrated route, never dropped.
 Views COLMAP did not register are left out of the calibrated reconstruction.
 """
@@ -161,6 +162,8 @@ def compare(cfg: CompareConfig, progress: bool = True) -> dict[str, Any]:
                         result = estimate_poses(paths, Path(tmp) / f"{idx}-{n}", colmap_opts)
                     except PoseEstimationError:
                         result = None
+                    if result is not None and len(result.registered) < 3:
+                        result = None  # a Sim(3) from camera centres needs three: counted as failed
                     pose_seconds[n] += time.perf_counter() - t0
                 registered[n].append(0 if result is None else len(result.registered))
                 for route in colmap_routes:
