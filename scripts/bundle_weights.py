@@ -29,7 +29,10 @@ def main() -> None:
     model, meta = load_checkpoint(args.checkpoint)
     if meta["route"] != args.route:
         raise SystemExit(f"checkpoint is of the {meta['route']} route, not {args.route}")
-    train_cfg = meta.get("train_config", {})
+    train_cfg = dict(meta.get("train_config", {}))
+    for key in ("data", "out", "init_from"):  # keep no paths of the training machine
+        if train_cfg.get(key):
+            train_cfg[key] = Path(train_cfg[key]).name
     out = {
         "route": meta["route"],
         "name": BUNDLED[args.route],
