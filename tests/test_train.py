@@ -43,22 +43,17 @@ def _cfg(root: Path, out: Path, **kw):
 
 
 def test_pipeline_learns_tiny_set(tiny_root, tmp_path):
-    """200 steps drive the training IoU from ~0.1 to above 0.7 (the networks and the loop learn).
+    """A few hundred steps (350) drive the training IoU above 0.8: the networks and the loop learn.
 
-    Measured: 0.744 after 200 steps of batch 5. The issue's 0.8 needs a few hundred more steps
-    than the test suite's time budget allows on 2 CPU cores.
+    (200 steps gave 0.744; about 90 s on two idle cores.)
     """
-    from p2v.checkpoint import load_checkpoint
-    from p2v.routes import get_route
-    from p2v.train import Stage, make_dataset, make_loader, train, validate
-
     # One category, no augmentation: memorising five cabinets from random single views.
-    cfg = _cfg(tiny_root, tmp_path / "run", stages=[Stage("single-view", 200, 1, False, False, 1e-3, 150)], batch_size=5, categories=["02933112"], augment=False, val_every=1000, checkpoint_every=1000)
+    cfg = _cfg(tiny_root, tmp_path / "run", stages=[Stage("single-view", 350, 1, False, False, 1e-3, 280)], batch_size=5, categories=["02933112"], augment=False, val_every=1000, checkpoint_every=1000)
     summary = train(cfg, progress=False)
     model, meta = load_checkpoint(tmp_path / "run" / "last")
     ds = make_dataset(cfg, "train", 1, train=False)
     score = validate(model, get_route("uncalibrated"), make_loader(ds, 8, 0, False, 0, False, False), 1, torch.device("cpu"), False)
-    assert score > 0.7, f"training IoU {score:.3f} after {len(summary['history'])} epochs"
+    assert score > 0.8, f"training IoU {score:.3f} after {len(summary['history'])} epochs"
     assert meta["dataset_hash"] and meta["model_config"]["variant"] == "F"
 
 
