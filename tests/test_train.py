@@ -47,6 +47,10 @@ def test_pipeline_learns_tiny_set(tiny_root, tmp_path):
 
     (200 steps gave 0.744; about 90 s on two idle cores.)
     """
+    from p2v.checkpoint import load_checkpoint
+    from p2v.routes import get_route
+    from p2v.train import Stage, make_dataset, make_loader, train, validate
+
     # One category, no augmentation: memorising five cabinets from random single views.
     cfg = _cfg(tiny_root, tmp_path / "run", stages=[Stage("single-view", 350, 1, False, False, 1e-3, 280)], batch_size=5, categories=["02933112"], augment=False, val_every=1000, checkpoint_every=1000)
     summary = train(cfg, progress=False)
