@@ -71,7 +71,7 @@ def _hr_paths(data: Path, taxonomy_id: str, model_id: str, view_ids: list[int]) 
     return [folder / f"{v:02d}.png" for v in view_ids]
 
 
-def _colmap_cameras_to_input_frame(cams, hr_size: float, lr_size: float, crop: tuple[float, float, float, float], out_size: int):
+def _colmap_cameras_to_input_frame(cams, lr_size: float, crop: tuple[float, float, float, float], out_size: int):
     """COLMAP cameras of the HR copies → cameras of the network's input views (crop + resize as the loader)."""
     return cams.resized(int(lr_size), int(lr_size)).cropped(*crop).resized(out_size, out_size)
 
@@ -173,8 +173,7 @@ def compare(cfg: CompareConfig, progress: bool = True) -> dict[str, Any]:
                         continue
                     keep = [i for i, p in enumerate(_hr_paths(data, tax, mid, view_ids[:n])) if p.name in result.registered]
                     est = result.cameras
-                    hr = float(est.size[0, 0])
-                    est_in = _colmap_cameras_to_input_frame(est, hr, 137, pre_crop(pre), 224)
+                    est_in = _colmap_cameras_to_input_frame(est, 137, pre_crop(pre), 224)
                     ref = gt_cams[keep]
                     t0 = time.perf_counter()
                     sub = {**sample, "images": sample["images"][:, keep]}

@@ -147,7 +147,7 @@ def _worker_init(_: int) -> None:
     random.seed(s)
 
 
-def to_device(batch: dict[str, Any], device: torch.device, channels_last: bool = False) -> dict[str, Any]:
+def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
     out = {}
     for k, v in batch.items():
         if isinstance(v, torch.Tensor):
