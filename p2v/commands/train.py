@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stage2-epochs", type=int, default=10, help="multi-view epochs")
     p.add_argument("--max-views", type=int, default=5, help="stage 2 draws 1..max-views views per batch")
     p.add_argument("--freeze", action=argparse.BooleanOptionalAction, default=True, help="freeze encoder/decoder in stage 2 (the author's prescription)")
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--batch-size", type=int, default=32, help="global batch: under torchrun split evenly across the processes (a multiple of their number)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
