@@ -19,8 +19,8 @@ from p2v.synth import CATEGORIES, make_object, render_object_views, render_view,
 from p2v.synth.command import build_config, parse_shard, render_dataset
 from p2v.synth.presets import RenderConfig, object_tasks, things3d_camera
 
-BULKY = ("02933112", "03211117", "03691459")  # cabinet, display, speaker
-THIN = ("03001627",)  # chair: legs a few voxels thick
+SYNSETS = tuple(s for s, _ in CATEGORIES)
+SET_VIEWS = 3
 
 
 def voxel_silhouette(occ: np.ndarray, placement: GridPlacement, K, R, t, width: int, height: int) -> np.ndarray:
@@ -71,21 +71,22 @@ def small_config(**kw) -> RenderConfig:
 
 @pytest.fixture(scope="module")
 def r2n2_set(tmp_path_factory) -> Path:
+    """One object of every category, 3 views, the default 512² copy, voxels at 32³ and 128³."""
     out = tmp_path_factory.mktemp("r2n2")
-    config = RenderConfig(synsets=BULKY + THIN, objects_per_category=1, views=4, size=137, hr_size=96, voxels=(32, 128), seed=3)
+    config = RenderConfig(synsets=SYNSETS, objects_per_category=1, views=SET_VIEWS, size=137, hr_size=512, voxels=(32, 128), seed=3)
     render_dataset(out, config, workers=1, progress=False)
     return out
 
 
-# --------------------------------------------------------------------------- the key test
-
-
-def test_voxels_project_onto_rendered_silhouettes(r2n2_set):
-    """128³ voxels through the cameras read back from rendering_metadata.txt match the alpha masks."""
-    ious, coverage = {}, []
-    for mdir in sorted((r2n2_set / "ShapeNetRendering").glob("*/*")):
+def silhouette_ious(root: Path, resolution: int) -> tuple[dict[str, list[float]], list[float]]:
+    """Per category, the IoU of every view's alpha mask with the voxels' silhouette through the
+    camera read back from rendering_metadata.txt (FACTS §1), and the fraction of rendered pixels
+    the voxels cover."""
+    ious: dict[str, list[float]] = {}
+    coverage = []
+    for mdir in sorted((root / "ShapeNetRendering").glob("*/*")):
         synset, model = mdir.parts[-2:]
-        occ, placement = read_binvox(r2n2_set / "ShapeNetVox128" / synset / model / "model.binvox")
+        occ, placement = read_binvox(root / f"ShapeNetVox{resolution}" / synset / model / "model.binvox")
         lines = (mdir / "rendering" / "rendering_metadata.txt").read_text().splitlines()
         for v, line in enumerate(lines):
             az, el, ip, ratio, _fov = (float(x) for x in line.split())
@@ -93,12 +94,26 @@ def test_voxels_project_onto_rendered_silhouettes(r2n2_set):
             K, R, t = r2n2_camera(az, el, ip, ratio, img.shape[1], img.shape[0])
             vox = voxel_silhouette(occ, placement, K, R, t, img.shape[1], img.shape[0])
             alpha = img[..., 3] > 127
-            ious.setdefault(synset, []).append((vox & alpha).sum() / (vox | alpha).sum())
-            coverage.append((vox & alpha).sum() / alpha.sum())
-    bulky = [iou for s in BULKY for iou in ious[s]]
-    assert np.mean(bulky) >= 0.95 and min(bulky) >= 0.9, ious
-    # The half-voxel convention dilates thin parts, but the voxels always cover the render.
-    assert min(ious["03001627"]) >= 0.8, ious
+            ious.setdefault(synset, []).append(float((vox & alpha).sum() / (vox | alpha).sum()))
+            coverage.append(float((vox & alpha).sum() / alpha.sum()))
+    return ious, coverage
+
+
+# --------------------------------------------------------------------------- the key test
+
+
+def test_voxels_project_onto_rendered_silhouettes(r2n2_set):
+    """128³ voxels ("solid" rule) through the cameras read back from rendering_metadata.txt match
+    the alpha masks of every category: IoU ≥ 0.95 on average and ≥ 0.9 in every view."""
+    ious, _ = silhouette_ious(r2n2_set, 128)
+    assert set(ious) == set(SYNSETS) and all(len(v) == SET_VIEWS for v in ious.values())
+    every = [iou for v in ious.values() for iou in v]
+    assert np.mean(every) >= 0.95 and min(every) >= 0.9, ious
+
+
+def test_32_voxels_cover_the_rendered_silhouettes(r2n2_set):
+    """32³ voxels ("touch" rule, binvox-like) are conservative: they cover the rendered pixels."""
+    _, coverage = silhouette_ious(r2n2_set, 32)
     assert min(coverage) >= 0.99, coverage
 
 
@@ -130,16 +145,123 @@ def test_antialiasing_gives_fractional_coverage_and_transparent_background():
     assert len(cams) == 2 and tuple(cams.size[0].tolist()) == (64.0, 64.0)
 
 
+def _premultiplied(img: np.ndarray) -> np.ndarray:
+    f = img.astype(np.float32) / 255.0
+    f[..., :3] *= f[..., 3:]
+    return f
+
+
 def test_hr_copy_has_the_same_camera(r2n2_set):
-    """The high-resolution copy, shrunk to 137², gives the same silhouette as the 137² image."""
-    mdir = next(iter(sorted((r2n2_set / "ShapeNetRendering").glob("*/*"))))
-    hr_dir = r2n2_set / "ShapeNetRenderingHR" / Path(*mdir.parts[-2:]) / "rendering"
-    assert (hr_dir / "rendering_metadata.txt").read_text() == (mdir / "rendering" / "rendering_metadata.txt").read_text()
-    lo = np.asarray(Image.open(mdir / "rendering" / "00.png"))[..., 3].astype(float)
-    hr = Image.open(hr_dir / "00.png")
-    assert hr.size == (96, 96) and hr.mode == "RGBA"
-    hr_alpha = np.asarray(hr.getchannel("A").resize((137, 137), Image.Resampling.BILINEAR)).astype(float)
-    assert np.abs(hr_alpha - lo).mean() < 6.0  # the same silhouette, up to resampling
+    """The 512² copy, area-resampled to 137² (K scales with the image, corner origin), is the 137² image."""
+    from p2v.synth.raycast import area_resample
+
+    for mdir in sorted((r2n2_set / "ShapeNetRendering").glob("*/*"))[:4]:
+        hr_dir = r2n2_set / "ShapeNetRenderingHR" / Path(*mdir.parts[-2:]) / "rendering"
+        assert (hr_dir / "rendering_metadata.txt").read_text() == (mdir / "rendering" / "rendering_metadata.txt").read_text()
+        for v in range(SET_VIEWS):
+            lo = np.asarray(Image.open(mdir / "rendering" / f"{v:02d}.png"))
+            hr = Image.open(hr_dir / f"{v:02d}.png")
+            assert hr.size == (512, 512) and hr.mode == "RGBA"
+            assert (lo[lo[..., 3] == 0][:, :3] == 0).all()  # transparent pixels are black
+            shrunk = area_resample(_premultiplied(np.asarray(hr)), 137, 137)
+            # The same samples, up to the 8-bit rounding of both files.
+            assert np.abs(shrunk[..., 3] * 255.0 - lo[..., 3]).max() <= 1.0
+            assert np.abs(shrunk[..., :3] * 255.0 - _premultiplied(lo)[..., :3] * 255.0).max() <= 2.0
+
+
+@pytest.mark.parametrize("hr_size", [96, 400, 512, 600])
+def test_render_with_copy_keeps_the_camera(hr_size):
+    """Both render paths (cast at hr_size, or at 4 × 137 and resampled) give the same silhouette."""
+    from p2v.synth.raycast import area_resample, hr_render_size, random_light, render_with_copy
+
+    obj = make_object("chair", 4)
+    K, R, t = r2n2_camera(130.0, 27.0, 0.0, 0.8, 137)
+    K_hr = r2n2_camera(130.0, 27.0, 0.0, 0.8, hr_size)[0]
+    img, copy = render_with_copy(obj, K, R, t, 137, random_light(np.random.default_rng(0), R), 4, hr_size, K_hr)
+    assert img.shape == (137, 137, 4) and copy.shape == (hr_size, hr_size, 4)
+    assert hr_render_size(137, hr_size, 4) == (hr_size if hr_size >= 479.5 else 548)
+    ref = render_view(obj, K, R, t, 137, 137, supersample=4)
+    a, b = img[..., 3] > 127, ref[..., 3] > 127
+    assert (a & b).sum() / (a | b).sum() > 0.97
+    shrunk = area_resample(_premultiplied(copy), 137, 137)[..., 3] * 255.0
+    assert np.abs(shrunk - ref[..., 3]).mean() < 3.0
+    with pytest.raises(ValueError, match="same camera"):
+        render_with_copy(obj, K, R, t, 137, random_light(np.random.default_rng(0), R), 4, hr_size, K_hr * 1.01)
+
+
+def test_camera_rays_pass_through_pixel_centres():
+    from p2v.synth.raycast import camera_rays, camera_rays_at
+
+    K, R, t = r2n2_camera(40.0, 28.0, 0.0, 0.8, 96)
+    K[0, 1] = 2.5  # with skew
+    window = (10, 20, 70, 90)
+    rays = camera_rays(K, R, t, 96, 96, window).astype(np.float64)
+    assert np.allclose(np.linalg.norm(rays[..., 3:], axis=-1), 1.0, atol=1e-6)
+    assert np.allclose(rays[..., :3], -R.T @ t, atol=1e-6)
+    x = (rays[..., :3] + rays[..., 3:]) @ R.T + t
+    uv = x @ K.T
+    uv = uv[..., :2] / uv[..., 2:]
+    jj, ii = np.mgrid[20:90, 10:70]
+    assert np.allclose(uv[..., 0], ii + 0.5, atol=1e-3) and np.allclose(uv[..., 1], jj + 0.5, atol=1e-3)
+    pix = np.array([0, 5, 61, 4199])
+    assert np.array_equal(camera_rays_at(K, R, t, 96, 96, window, pix), camera_rays(K, R, t, 96, 96, window).reshape(-1, 6)[pix])
+
+
+def test_culling_and_window_do_not_change_the_render(monkeypatch):
+    """Casting only the tiles that can see a part gives exactly the image of casting every pixel."""
+    import p2v.synth.raycast as rc
+
+    obj = make_object("lamp", 2)
+    K, R, t = r2n2_camera(70.0, 26.0, 0.0, 0.7, 160)
+    light = rc.random_light(np.random.default_rng(1), R)
+    culled = rc.render_linear(obj, K, R, t, 160, 160, light)
+    monkeypatch.setattr(rc, "covered_tiles", lambda *a, **k: None)
+    full = rc.render_linear(obj, K, R, t, 160, 160, light, window=(0, 0, 160, 160))
+    assert np.array_equal(culled, full) and (full[..., 3] > 0).sum() > 500
+
+
+def test_windowed_area_resampling_equals_the_whole_image():
+    from p2v.synth.raycast import area_resample, area_resample_window
+
+    rng = np.random.default_rng(0)
+    for src, dst, (x0, y0, x1, y1) in [((512, 512), (137, 137), (101, 57, 433, 390)), ((548, 548), (512, 512), (3, 0, 548, 211)), ((300, 200), (77, 64), (13, 17, 251, 199))]:
+        full = np.zeros((src[1], src[0], 4), np.float32)
+        full[y0:y1, x0:x1] = rng.random((y1 - y0, x1 - x0, 4), dtype=np.float32)
+        part, (a0, b0, a1, b1) = area_resample_window(full[y0:y1, x0:x1], (x0, y0, x1, y1), src, dst)
+        mine = np.zeros((dst[1], dst[0], 4), np.float32)
+        mine[b0:b1, a0:a1] = part
+        assert np.allclose(mine, area_resample(full, *dst), atol=1e-6)
+    # An area filter of a constant image is that constant (weights sum to one).
+    ones, _ = area_resample_window(np.ones((512, 512), np.float32), (0, 0, 512, 512), (512, 512), (137, 137))
+    assert np.allclose(ones, 1.0, atol=1e-6)
+
+
+def test_value_noise_follows_its_definition():
+    """The optimised (float32, row layout) value noise equals the plain trilinear lattice formula."""
+    from p2v.synth.textures import _M1, _M2, _M3, value_noise
+
+    def lattice(ix, iy, iz, salt):
+        h = (ix.astype(np.uint32) * _M1) ^ np.uint32(salt) ^ (iy.astype(np.uint32) * _M2) ^ (iz.astype(np.uint32) * _M3)
+        h ^= h >> np.uint32(15)
+        h *= np.uint32(0x2C1B3C6D)
+        h ^= h >> np.uint32(12)
+        h *= np.uint32(0x297A2D39)
+        h ^= h >> np.uint32(15)
+        return (h >> np.uint32(8)).astype(np.float64) / 16777216.0
+
+    p = np.random.default_rng(0).uniform(-40, 40, (5000, 3))
+    i = np.floor(p).astype(np.int64)
+    f = p - i
+    f = f * f * (3 - 2 * f)
+    ref = np.zeros(len(p))
+    for a in (0, 1):
+        for b in (0, 1):
+            for c in (0, 1):
+                w = (f[:, 0] if a else 1 - f[:, 0]) * (f[:, 1] if b else 1 - f[:, 1]) * (f[:, 2] if c else 1 - f[:, 2])
+                ref += w * lattice(i[:, 0] + a, i[:, 1] + b, i[:, 2] + c, 77)
+    out = value_noise(p, 77)
+    assert out.dtype == np.float32 and np.abs(out - ref).max() < 1e-4
+    assert 0 <= out.min() and out.max() < 1
 
 
 # --------------------------------------------------------------------------- geometry
@@ -190,12 +312,39 @@ def test_sdf_and_mesh_describe_the_same_solid(category):
 
 
 def test_hierarchical_voxelization_equals_dense():
-    for category in ("chair", "watercraft"):
+    import torch
+
+    from p2v.synth.shapes import part_offsets, voxel_rule
+
+    for category, resolutions in (("chair", (32, 128)), ("watercraft", (64,))):
         obj = make_object(category, 11)
-        for res in (64, 128):
+        for res in resolutions:
             placement = GridPlacement(res)
-            dense = obj.sdf(placement.centers(dtype=__import__("torch").float64).numpy().reshape(-1, 3)).reshape(res, res, res) < 0.5 * placement.voxel_size
-            assert np.array_equal(voxelize(obj, placement), dense)
+            centres = placement.centers(dtype=torch.float64).numpy().reshape(-1, 3)
+            rule = voxel_rule(res)
+            assert rule == ("touch" if res <= 32 else "solid")
+            if rule == "touch":
+                dense = obj.sdf(centres) < 0.5 * placement.voxel_size
+            else:
+                dense = obj.offset_sdf(centres, part_offsets(obj, placement.voxel_size, rule)) < 0
+            assert np.array_equal(voxelize(obj, placement), dense.reshape(res, res, res))
+
+
+def test_solid_rule_keeps_sub_voxel_parts_one_voxel_thick():
+    """A plate thinner than a voxel, centred between two layers of voxel centres, keeps a layer."""
+    from p2v.synth.shapes import Box, ProceduralObject
+    from p2v.synth.textures import random_texture
+
+    tex = random_texture(np.random.default_rng(0))
+    plate = Box(np.zeros(3), np.eye(3), np.array([0.3 / 128, 0.3, 0.3]))  # 0.6 voxels thick at 128³, x ∈ ±0.3 voxel
+    obj = ProceduralObject("04530566", 0, [plate], [tex], normalize=False)
+    placement = GridPlacement(128)
+    solid = voxelize(obj, placement, rule="solid")
+    layers = solid.any(axis=(1, 2))
+    assert 1 <= layers.sum() <= 2 and solid[:, 64, 64].sum() == layers.sum()
+    inside_only = obj.sdf(placement.centers(dtype=__import__("torch").float64).numpy().reshape(-1, 3)) < 0
+    assert not inside_only.any()  # the plain centre test loses the plate
+    assert voxelize(obj, placement, rule="touch").sum() >= solid.sum()
 
 
 # --------------------------------------------------------------------------- layout
@@ -203,16 +352,16 @@ def test_hierarchical_voxelization_equals_dense():
 
 def test_r2n2_layout_and_split_follow_the_official_format(r2n2_set):
     split = json.loads((r2n2_set / "split.json").read_text())
-    assert [e["taxonomy_id"] for e in split] == ["02933112", "03001627", "03211117", "03691459"]
+    assert [e["taxonomy_id"] for e in split] == list(SYNSETS)
     for e in split:
         assert set(e) == {"taxonomy_id", "taxonomy_name", "baseline", "train", "val", "test"}
         ids = e["train"] + e["val"] + e["test"]
         assert len(ids) == 1 and all(len(i) == 32 and int(i, 16) >= 0 for i in ids)
         for model in ids:
             rdir = r2n2_set / "ShapeNetRendering" / e["taxonomy_id"] / model / "rendering"
-            assert (rdir / "renderings.txt").read_text().split() == [f"{v:02d}.png" for v in range(4)]
+            assert (rdir / "renderings.txt").read_text().split() == [f"{v:02d}.png" for v in range(SET_VIEWS)]
             lines = (rdir / "rendering_metadata.txt").read_text().splitlines()
-            assert len(lines) == 4
+            assert len(lines) == SET_VIEWS
             for line in lines:
                 az, el, ip, ratio, fov = (float(x) for x in line.split())
                 assert 0 <= az < 360 and 25 <= el < 30 and ip == 0 and 0.65 <= ratio < 0.95 and fov == 25
@@ -223,7 +372,7 @@ def test_r2n2_layout_and_split_follow_the_official_format(r2n2_set):
                 occ, placement = read_binvox(r2n2_set / f"ShapeNetVox{res}" / e["taxonomy_id"] / model / "model.binvox")
                 assert occ.shape == (res,) * 3 and placement.translate == (-0.5, -0.5, -0.5) and placement.scale == 1.0
     meta = json.loads((r2n2_set / "dataset.json").read_text())
-    assert meta["preset"] == "r2n2" and meta["total_objects"] == 4 and meta["seed"] == 3
+    assert meta["preset"] == "r2n2" and meta["total_objects"] == len(SYNSETS) and meta["seed"] == 3
     names = {d["taxonomy_name"] for d in json.loads(json.dumps(split))}
     assert "cabinet" in names
 

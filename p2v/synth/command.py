@@ -90,7 +90,27 @@ def build_config(args: argparse.Namespace):
     )
 
 
-def _init_worker() -> None:
+def _keep_freed_memory() -> None:
+    """Let glibc's malloc keep freed memory instead of returning it to the system.
+
+    Rendering allocates and frees arrays of a few MB per view; by default glibc maps each
+    anew (and trims the heap), so every view pays ~1,300 page faults (≈ 2.5 ms, 8 % of its
+    time). Raising the mmap and trim thresholds keeps those pages in the process. No-op
+    where the C library is not glibc.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's mallopt parameters
+        libc.mallopt(m_mmap_threshold, 256 << 20)
+        libc.mallopt(m_trim_threshold, 512 << 20)
+    except (OSError, AttributeError):
+        pass
+
+
+def _init_worker(own_process: bool = True) -> None:
     # Each worker is one process on one core: keep libraries from spawning their own threads.
     try:
         import cv2
@@ -98,6 +118,8 @@ def _init_worker() -> None:
         cv2.setNumThreads(1)
     except ImportError:
         pass
+    if own_process:  # not in a caller's process (render_dataset with one worker runs in-process)
+        _keep_freed_memory()
 
 
 def _parse_detail(text: str | None) -> tuple[float, float] | None:
@@ -143,7 +165,7 @@ def render_dataset(out: Path, config, shard: tuple[int, int] = (1, 1), workers: 
     stats = {"objects": 0, "views": 0, "bytes": 0, "dropped": 0}
     bar = tqdm(total=len(jobs), desc=f"render {config.preset}", unit="obj", disable=not progress)
     if workers <= 1 or len(jobs) <= 1:
-        _init_worker()
+        _init_worker(own_process=False)
         results = map(_work, jobs)
         pool = None
     else:
@@ -167,6 +189,7 @@ def render_dataset(out: Path, config, shard: tuple[int, int] = (1, 1), workers: 
 
 
 def run(args: argparse.Namespace) -> int:
+    _keep_freed_memory()  # the p2v render process itself (renders in-process with --workers 1)
     config = build_config(args)
     shard = parse_shard(args.shard)
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)

@@ -15,10 +15,17 @@ project reads the procedural set and the real one alike::
 
 The cameras are R2N2's (docs/conventions.md): ``calib.cameras.r2n2_camera`` of the metadata
 *as written* (numbers rounded like the real files), so reading the file back gives the exact
-camera the image was drawn with. The 137² image is the 4×-super-sampled render box-filtered
-down (alpha = fractional coverage). The high-resolution copy is resampled (area filter) from
-the same 548² render when ``--hr-size ≤ 4 × size`` — by docs/conventions.md that *is* the
-same camera with ``K = r2n2_intrinsics(hr_size)`` — and rendered directly otherwise.
+camera the image was drawn with. Each view is cast once (``raycast.render_with_copy``):
+where a high-resolution copy is written and ``--hr-size ≥ (supersample − ½) × size`` (the
+default 512 ≥ 3.5 × 137), the scene is cast at ``hr_size²`` with ``K = r2n2_intrinsics(hr_size)``,
+which is the copy, and the 137² image is its area resampling (512 / 137 ≈ 3.7 samples per
+pixel and axis); otherwise it is cast at ``supersample × size`` (548² by default), box-filtered
+down to 137² and, for a smaller copy, area-resampled to ``hr_size``. By docs/conventions.md
+(pixel origin at the corner) every one of these is the same camera; alpha is the fractional
+coverage.
+
+The voxel grids follow docs/conventions.md ("Voxel grid"): the binvox-like "touch" rule at
+32³ (as ShapeNetVox32), the "solid" rule above.
 
 ``things3d`` follows the paper's Things3D protocol (§3: 24 views, yaw U[0, 360), pitch 30°,
 roll 0, focal 96 mm, 256², random light power and specular, views with more than 12.5 % of
@@ -49,7 +56,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import io
 import json
 import math
 from dataclasses import asdict, dataclass, field
@@ -62,20 +68,21 @@ from p2v.errors import P2VError
 from p2v.grid import GridPlacement
 from p2v.io import atomic_path, write_json, write_text
 from p2v.synth.categories import CATEGORIES, OFFICIAL_NAMES, SYNSET_NAMES, make_object
-from p2v.synth.raycast import Light, box_downsample, render_linear, render_view, random_light, to_rgba8
+from p2v.synth.profiling import phase
+from p2v.synth.raycast import Light, box_downsample, random_light, render_linear, render_with_copy, to_rgba8
 from p2v.synth.shapes import Box, ProceduralObject, rotation, voxelize
 from p2v.synth.textures import random_texture
 from p2v.synth.views import format_metadata_line, parse_metadata_line, sample_r2n2_metadata
 
 PRESETS = ("r2n2", "things3d")
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: "solid" voxels above 32³, 137² views from the 512² render, OpenCV PNG encoder
 SPLIT_FRACTIONS = (0.7, 0.1, 0.2)  # train, val, test, by object
 THINGS3D_DISTANCE = 5.0
 THINGS3D_FOCAL_MM = 96.0
 THINGS3D_SENSOR_MM = 32.0
 THINGS3D_PITCH_DEG = 30.0
 THINGS3D_MAX_OCCLUSION = 0.125
-PNG_COMPRESS_LEVEL = 1  # deterministic; level 6 makes files ~20 % smaller for 2× the encoding time
+PNG_COMPRESSION, PNG_STRATEGY, PNG_FILTER = 1, "RLE", "SUB"  # see png_bytes
 
 
 @dataclass(frozen=True)
@@ -194,20 +201,32 @@ def write_index(out: Path, config: RenderConfig, tasks: list[ObjectTask]) -> Non
     write_json(out / "dataset.json", dataset_json(config, tasks))
 
 
-def png_bytes(img: np.ndarray) -> bytes:
-    from PIL import Image
+def png_bytes(img: np.ndarray, bgra: bool = False) -> bytes:
+    """PNG of a ``uint8`` image: grey ``(H, W)``, RGB(A) ``(H, W, 3|4)`` (or BGR(A) with ``bgra=True``).
 
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
-    return buf.getvalue()
+    libpng through OpenCV with one fixed filter (SUB) and run-length deflate: about 2× faster
+    than adaptive filtering with zlib level 1 and ~8 % smaller on these renders (mostly
+    transparent background). Deterministic for a given library version.
+    """
+    import cv2
+
+    with phase("png encoding"):
+        if img.ndim == 3 and not bgra:
+            img = img[..., [2, 1, 0, 3]] if img.shape[2] == 4 else img[..., ::-1]
+        params = [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION, cv2.IMWRITE_PNG_STRATEGY, getattr(cv2, f"IMWRITE_PNG_STRATEGY_{PNG_STRATEGY}"), cv2.IMWRITE_PNG_FILTER, getattr(cv2, f"IMWRITE_PNG_FILTER_{PNG_FILTER}")]
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), params)
+        if not ok:
+            raise P2VError("PNG encoding failed")
+        return buf.tobytes()
 
 
-def write_png(path: Path, img: np.ndarray) -> int:
+def write_png(path: Path, img: np.ndarray, bgra: bool = False) -> int:
     """Write a PNG atomically (temporary file + rename; no fsync per image, which costs more
     than rendering it, so a crash can lose the last images but never leaves a partial one)."""
-    data = png_bytes(img)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
+    data = png_bytes(img, bgra)
+    with phase("file writes"):
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(data)
     return len(data)
 
 
@@ -216,8 +235,11 @@ def write_voxels(out: Path, task: ObjectTask, obj: ProceduralObject, resolutions
     for r in resolutions:
         placement = GridPlacement(r, (-0.5, -0.5, -0.5), 1.0)
         path = out / f"ShapeNetVox{r}" / task.synset / task.model_id / "model.binvox"
-        write_binvox(path, voxelize(obj, placement), placement)
-        n += path.stat().st_size
+        with phase("voxelization"):
+            occ = voxelize(obj, placement)
+        with phase("file writes"):
+            write_binvox(path, occ, placement)
+            n += path.stat().st_size
     return n
 
 
@@ -228,7 +250,8 @@ def render_r2n2_object(out: Path, config: RenderConfig, task: ObjectTask) -> dic
     """Render, voxelize and write one object in the R2N2 layout; returns counts."""
     from calib.cameras import r2n2_camera
 
-    obj = make_object(task.synset, task.seed)
+    with phase("mesh generation"):
+        obj = make_object(task.synset, task.seed)
     if config.detail is not None:  # stronger fine texture: what few-view COLMAP needs (calib benchmark)
         for tex in obj.textures:
             tex.detail, tex.detail_frequency = config.detail
@@ -241,27 +264,22 @@ def render_r2n2_object(out: Path, config: RenderConfig, task: ObjectTask) -> dic
     size, hr, s = config.size, config.hr_size, config.supersample
     if split_of(config)[task.model_id] not in config.hr_splits:
         hr = 0
-    resample_hr = 0 < hr <= s * size
     nbytes = 0
     for v in range(config.views):
         az, el, ip, ratio, _ = meta[v]
         K, R, t = r2n2_camera(az, el, ip, ratio, size)
         light = random_light(rng, R)
-        if resample_hr:
-            img, (img_hr,) = render_view(obj, K, R, t, size, size, light, supersample=s, extra_sizes=(hr,))
-        else:
-            img = render_view(obj, K, R, t, size, size, light, supersample=s)
-            if hr:
-                Kh, Rh, th = r2n2_camera(az, el, ip, ratio, hr)
-                img_hr = render_view(obj, Kh, Rh, th, hr, hr, light, supersample=1)
-        nbytes += write_png(base / names[v], img)
+        K_hr = r2n2_camera(az, el, ip, ratio, hr)[0] if hr else None
+        img, img_hr = render_with_copy(obj, K, R, t, size, light, s, hr, K_hr, order="bgra")
+        nbytes += write_png(base / names[v], img, bgra=True)
         if hr:
-            nbytes += write_png(hr_base / names[v], img_hr)
+            nbytes += write_png(hr_base / names[v], img_hr, bgra=True)
     listing = "".join(n + "\n" for n in names)
     metadata = "".join(l + "\n" for l in lines)
-    for b in [base] + ([hr_base] if hr else []):
-        write_text(b / "renderings.txt", listing)
-        write_text(b / "rendering_metadata.txt", metadata)
+    with phase("file writes"):
+        for b in [base] + ([hr_base] if hr else []):
+            write_text(b / "renderings.txt", listing)
+            write_text(b / "rendering_metadata.txt", metadata)
     nbytes += write_voxels(out, task, obj, config.voxels)
     return {"views": config.views, "bytes": nbytes}
 

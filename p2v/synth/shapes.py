@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from p2v.grid import GridPlacement
+from p2v.synth.profiling import phase
 
 # --------------------------------------------------------------------------- helpers
 
@@ -136,7 +137,16 @@ class Primitive:
         self.R = np.asarray(self.R, dtype=np.float64)
 
     def to_local(self, p: np.ndarray) -> np.ndarray:
-        return (p - self.center) @ self.R
+        """World points ``(N, 3)`` in the local frame, ``(p − center) R`` (written out: no BLAS threads)."""
+        q = p - self.center
+        R = self.R
+        out = np.empty_like(q)
+        for k in range(3):  # column by column: long inner loops
+            col = q[:, 0] * R[0, k]
+            col += q[:, 1] * R[1, k]
+            col += q[:, 2] * R[2, k]
+            out[:, k] = col
+        return out
 
     def sdf(self, p: np.ndarray) -> np.ndarray:
         """Signed distance at world points ``(N, 3)`` → ``(N,)``."""
@@ -157,6 +167,11 @@ class Primitive:
     def local_mesh(self) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
+    @property
+    def thickness(self) -> float:
+        """The part's smallest dimension (the diameter of a rod, the thickness of a plate)."""
+        raise NotImplementedError
+
 
 @dataclass
 class Box(Primitive):
@@ -172,7 +187,8 @@ class Box(Primitive):
 
     def local_sdf(self, q: np.ndarray) -> np.ndarray:
         d = np.abs(q) - (self.half - self.radius)
-        return _length(np.maximum(d, 0.0)) + np.minimum(d.max(axis=-1), 0.0) - self.radius
+        dmax = np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2])
+        return _length(np.maximum(d, 0.0)) + np.minimum(dmax, 0.0) - self.radius
 
     def local_mesh(self) -> tuple[np.ndarray, np.ndarray]:
         h, r = self.half, self.radius
@@ -224,6 +240,10 @@ class Box(Primitive):
     def transformed(self, offset, scale):
         return Box((self.center - offset) * scale, self.R, self.half * scale, self.radius * scale)
 
+    @property
+    def thickness(self) -> float:
+        return 2.0 * float(self.half.min())
+
 
 @dataclass
 class Frustum(Primitive):
@@ -254,6 +274,10 @@ class Frustum(Primitive):
     def transformed(self, offset, scale):
         return Frustum((self.center - offset) * scale, self.R, self.h * scale, self.r1 * scale, self.r2 * scale)
 
+    @property
+    def thickness(self) -> float:
+        return 2.0 * min(self.h, max(self.r1, self.r2))
+
 
 @dataclass
 class Capsule(Primitive):
@@ -276,6 +300,10 @@ class Capsule(Primitive):
 
     def transformed(self, offset, scale):
         return Capsule((self.center - offset) * scale, self.R, self.h * scale, self.radius * scale)
+
+    @property
+    def thickness(self) -> float:
+        return 2.0 * self.radius
 
 
 @dataclass
@@ -306,6 +334,10 @@ class Ellipsoid(Primitive):
     def transformed(self, offset, scale):
         return Ellipsoid((self.center - offset) * scale, self.R, self.radii * scale)
 
+    @property
+    def thickness(self) -> float:
+        return 2.0 * float(self.radii.min())
+
 
 @dataclass
 class Torus(Primitive):
@@ -335,6 +367,10 @@ class Torus(Primitive):
 
     def transformed(self, offset, scale):
         return Torus((self.center - offset) * scale, self.R, self.major * scale, self.minor * scale)
+
+    @property
+    def thickness(self) -> float:
+        return 2.0 * self.minor
 
 
 # --------------------------------------------------------------------------- the object
@@ -375,6 +411,9 @@ class ProceduralObject:
         self.triangle_part = np.concatenate([np.full(len(f), i, np.int32) for i, (_, f) in enumerate(self.part_meshes)])
         self._scene = None
         self._corner_normals = None
+        self._corner_normals_t = None
+        self._texture_index = None
+        self._texture_list = None
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -401,6 +440,18 @@ class ProceduralObject:
             out[s : s + chunk] = d
         return out
 
+    def offset_sdf(self, points: np.ndarray, offsets: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
+        """``min_p (sdf_p − offsets[p])`` at ``points (N, 3)``: the union of the parts each grown by its offset."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        out = np.empty(len(p))
+        for s in range(0, len(p), chunk):
+            q = p[s : s + chunk]
+            d = np.full(len(q), np.inf)
+            for part, off in zip(self.parts, offsets):
+                np.minimum(d, part.sdf(q) - off, out=d)
+            out[s : s + chunk] = d
+        return out
+
     def nearest_part(self, points: np.ndarray) -> np.ndarray:
         """Index of the part with the smallest signed distance, ``(N,)``."""
         return np.argmin(self.part_sdfs(points), axis=0)
@@ -413,10 +464,39 @@ class ProceduralObject:
         """
         p = np.asarray(points).reshape(-1, 3)
         ids = self.nearest_part(p) if part_ids is None else np.asarray(part_ids).reshape(-1)
-        out = np.zeros((len(p), 3), dtype=np.float32)
-        for i, sel in _groups(ids):
-            out[sel] = self.textures[i](p[sel])
+        return np.ascontiguousarray(self.color_t(np.ascontiguousarray(p.T, dtype=np.float32), ids).T)
+
+    def color_t(self, pt: np.ndarray, part_ids: np.ndarray) -> np.ndarray:
+        """:meth:`color` at points given as rows ``pt (3, N)`` float32 → rows ``(3, N)`` float32.
+
+        Parts sharing a texture are evaluated together (a texture is a function of the
+        position only, so grouping does not change the result).
+        """
+        tex_ids = self.texture_index[np.asarray(part_ids).reshape(-1)]
+        n = pt.shape[1]
+        if len(self.texture_list) == 1 or (n and (tex_ids == tex_ids[0]).all()):
+            k = int(tex_ids[0]) if n else 0
+            return self.texture_list[k].eval_t(pt)
+        out = np.empty((3, n), dtype=np.float32)
+        for k in np.flatnonzero(np.bincount(tex_ids, minlength=len(self.texture_list))):
+            sel = np.flatnonzero(tex_ids == k)
+            out[:, sel] = self.texture_list[int(k)].eval_t(np.ascontiguousarray(pt[:, sel]))
         return out
+
+    @property
+    def texture_index(self) -> np.ndarray:
+        """``(P,) int64``: index of each part's texture in :attr:`texture_list` (distinct textures)."""
+        if getattr(self, "_texture_index", None) is None or len(self._texture_index) != len(self.textures):
+            distinct: dict[int, int] = {}
+            self._texture_index = np.array([distinct.setdefault(id(t), len(distinct)) for t in self.textures], dtype=np.int64)
+            self._texture_list = list({id(t): t for t in self.textures}.values())
+        return self._texture_index
+
+    @property
+    def texture_list(self) -> list:
+        """The distinct texture objects of :attr:`textures`, in order of first use."""
+        self.texture_index  # noqa: B018  (builds both)
+        return self._texture_list
 
     def normals(self, points: np.ndarray, part_ids: np.ndarray, eps: float = 2e-4) -> np.ndarray:
         """Unit outward normals ``(N, 3)`` float32: the SDF gradient of the given parts."""
@@ -436,6 +516,11 @@ class ProceduralObject:
         interpolates these with the hit's barycentrics (smooth curved parts, crisp edges).
         """
         if self._corner_normals is None:
+            self._corner_normals = self._compute_corner_normals()
+        return self._corner_normals
+
+    def _compute_corner_normals(self) -> np.ndarray:
+        with phase("scene build"):
             out = np.empty((len(self.triangles), 3, 3), dtype=np.float32)
             start = 0
             for part, (v, f) in zip(self.parts, self.part_meshes):
@@ -445,31 +530,60 @@ class ProceduralObject:
                 g /= np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
                 out[start : start + len(f)] = g
                 start += len(f)
-            self._corner_normals = out
-        return self._corner_normals
+            return out
 
     @property
     def triangle_offsets(self) -> np.ndarray:
         """``(P,) int64``: index of each part's first triangle in :attr:`triangles`."""
-        return np.cumsum([0] + [len(f) for _, f in self.part_meshes[:-1]]).astype(np.int64)
+        if getattr(self, "_triangle_offsets", None) is None:
+            self._triangle_offsets = np.cumsum([0] + [len(f) for _, f in self.part_meshes[:-1]]).astype(np.int64)
+        return self._triangle_offsets
 
     def interpolated_normals(self, part_ids: np.ndarray, primitive_ids: np.ndarray, uvs: np.ndarray) -> np.ndarray:
         """Normals ``(N, 3)`` at ray hits from the hit part, triangle and barycentrics ``(N, 2)``."""
-        cn = self.corner_normals[self.triangle_offsets[part_ids] + primitive_ids]  # (N, 3, 3)
-        u, v = uvs[:, 0:1], uvs[:, 1:2]
-        n = cn[:, 0] * (1.0 - u - v) + cn[:, 1] * u + cn[:, 2] * v
-        return n / np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
+        return np.ascontiguousarray(self.interpolated_normals_t(part_ids, primitive_ids, uvs).T)
+
+    def interpolated_normals_t(self, part_ids: np.ndarray, primitive_ids: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+        """:meth:`interpolated_normals` as rows ``(3, N)`` float32 (unit length)."""
+        if self._corner_normals_t is None:
+            # (9, M): corner-major rows [c0x, c0y, c0z, c1x, …] for one gather per hit.
+            self._corner_normals_t = np.ascontiguousarray(self.corner_normals.reshape(-1, 9).T)
+        tri = self.triangle_offsets[np.asarray(part_ids, dtype=np.int64)] + primitive_ids
+        cn = np.take(self._corner_normals_t, tri, axis=1)  # (9, N)
+        u = np.ascontiguousarray(uvs[:, 0], dtype=np.float32)
+        v = np.ascontiguousarray(uvs[:, 1], dtype=np.float32)
+        w = np.float32(1.0) - u - v
+        n = cn[0:3] * w
+        n += cn[3:6] * u
+        n += cn[6:9] * v
+        norm = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+        n *= np.float32(1.0) / np.maximum(norm, np.float32(1e-12))
+        return n
 
     def raycasting_scene(self):
         """The open3d Embree scene of this object (one geometry per part), built once."""
         if self._scene is None:
             import open3d as o3d
 
-            scene = o3d.t.geometry.RaycastingScene(nthreads=1)
-            for v, f in self.part_meshes:
-                scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f.astype(np.uint32)))
-            self._scene = scene
+            with phase("scene build"):
+                scene = o3d.t.geometry.RaycastingScene(nthreads=1)
+                for v, f in self.part_meshes:
+                    scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f.astype(np.uint32)))
+                self._scene = scene
         return self._scene
+
+    @property
+    def part_boxes(self) -> np.ndarray:
+        """``(P, 8, 3)``: corners of each part's mesh bounding box in the part's own frame (an oriented box around it)."""
+        if getattr(self, "_part_boxes", None) is None:
+            boxes = []
+            for part, (v, _) in zip(self.parts, self.part_meshes):
+                local = (v.astype(np.float64) - part.center) @ part.R
+                lo, hi = local.min(axis=0), local.max(axis=0)
+                c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+                boxes.append(c @ part.R.T + part.center)
+            self._part_boxes = np.stack(boxes)
+        return self._part_boxes
 
     @property
     def bounds(self) -> np.ndarray:
@@ -500,29 +614,62 @@ def _sdf_gradient(part: Primitive, q: np.ndarray, eps: float) -> np.ndarray:
 
 # --------------------------------------------------------------------------- voxelization
 
+VOXEL_RULES = ("touch", "solid")
+TOUCH_MAX_RESOLUTION = 32  # the "touch" rule up to this resolution, "solid" above
+THIN_MARGIN = 1e-3  # "solid": thin parts grow to (1 + this) voxels, so a layer of centres always falls inside
 
-def voxelize(obj: ProceduralObject, placement: GridPlacement, level: float = 0.5, lipschitz: float = 1.5) -> np.ndarray:
-    """Occupancy ``[x, y, z]`` (bool, ``R³``): the SDF at the voxel centre is below ``level`` voxels.
 
-    ``level = 0.5`` (half a voxel) is the project's convention (docs/conventions.md: a voxel
-    is occupied when the solid touches it); ``level = 0`` keeps only voxels whose centre is
-    inside.
+def voxel_rule(resolution: int) -> str:
+    """The project's occupancy rule at a resolution (docs/conventions.md, "Voxel grid").
 
-    Coarse to fine: cells of a coarse grid whose centre's SDF is farther from the threshold
-    than ``lipschitz × (distance to the farthest fine centre)`` are filled (or left empty)
-    wholesale; only cells near the surface are refined. ``lipschitz`` > 1 covers the
+    ``"touch"`` up to :data:`TOUCH_MAX_RESOLUTION` (binvox-like, as ShapeNetVox32),
+    ``"solid"`` above.
+    """
+    return "touch" if int(resolution) <= TOUCH_MAX_RESOLUTION else "solid"
+
+
+def part_offsets(obj: ProceduralObject, voxel_size: float, rule: str) -> np.ndarray:
+    """Per-part growth ``(P,)`` in object units that a voxel centre may lie outside a part.
+
+    ``"touch"``: half a voxel for every part (the voxel's centre within half a voxel of the
+    surface). ``"solid"``: 0 (the centre inside), except for parts thinner than a voxel,
+    which grow to a hair over one voxel (half the missing thickness on each side), so that
+    they keep at least one layer of voxels instead of vanishing between the centres.
+    """
+    if rule == "touch":
+        return np.full(len(obj.parts), 0.5 * voxel_size)
+    if rule == "solid":
+        target = voxel_size * (1.0 + THIN_MARGIN)
+        return np.array([max(0.0, 0.5 * (target - p.thickness)) for p in obj.parts])
+    raise ValueError(f"rule must be one of {VOXEL_RULES}, got {rule!r}")
+
+
+def voxelize(obj: ProceduralObject, placement: GridPlacement, rule: str | None = None, lipschitz: float = 1.5) -> np.ndarray:
+    """Occupancy ``[x, y, z]`` (bool, ``R³``) of ``obj`` on ``placement``'s grid.
+
+    A voxel is occupied when its centre lies within :func:`part_offsets` of some part:
+    ``rule="touch"`` (the solid touches the voxel: signed distance at the centre below half
+    a voxel), ``rule="solid"`` (the centre inside the solid, every part at least one voxel
+    thick), or ``None`` for the project's rule at that resolution (:func:`voxel_rule`).
+
+    Coarse to fine: cells of a coarse grid whose centre's distance is farther from the
+    threshold than ``lipschitz × (distance to the farthest fine centre)`` are filled (or left
+    empty) wholesale; only cells near the surface are refined. ``lipschitz`` > 1 covers the
     ellipsoid bound's slack; the result equals dense evaluation (tested).
     """
     res = int(placement.resolution)
     vs = placement.voxel_size
-    thr = float(level) * vs
+    rule = voxel_rule(res) if rule is None else rule
+    offsets = part_offsets(obj, vs, rule)
+    if rule == "touch":
+        thr, dist = 0.5 * vs, obj.sdf  # the same test as sdf − offset < 0, one subtraction fewer
+    else:
+        thr, dist = 0.0, lambda q: obj.offset_sdf(q, offsets)
     t0 = np.asarray(placement.translate, dtype=np.float64)
     # Coarsest level: res / 2^k ≥ 8 (exact when res is not a power of two times that).
-    levels = 0
     r0 = res
     while r0 % 2 == 0 and r0 > 16:
         r0 //= 2
-        levels += 1
     f0 = res // r0  # fine voxels per coarse cell along an axis
     idx = np.stack(np.meshgrid(*[np.arange(r0)] * 3, indexing="ij"), -1).reshape(-1, 3)
     occ = np.zeros((res, res, res), dtype=bool)
@@ -532,7 +679,7 @@ def voxelize(obj: ProceduralObject, placement: GridPlacement, level: float = 0.5
     while True:
         # Cell centre in world units; every fine voxel centre inside is within `reach` of it.
         centres = t0 + (cells * size + size / 2.0) * vs
-        d = obj.sdf(centres)
+        d = dist(centres)
         if size == 1:
             c = cells[d < thr]
             occ[c[:, 0], c[:, 1], c[:, 2]] = True

@@ -42,49 +42,92 @@ def _mix32(h: np.ndarray) -> np.ndarray:
     h ^= h >> np.uint32(12)
     h *= np.uint32(0x297A2D39)
     h ^= h >> np.uint32(15)
-    return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / 16777216.0)
+    h >>= np.uint32(8)
+    out = h.astype(np.float32)
+    out *= np.float32(1.0 / 16777216.0)
+    return out
+
+
+def _lattice(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Integer cell (wrapped to uint32) and fractional position of ``q (3, N)`` float32."""
+    fl = np.floor(q)
+    f = q - fl
+    return fl.astype(np.int32).view(np.uint32), f
+
+
+def _lerp_(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``a + (b − a)·w``, written into ``b``."""
+    b -= a
+    b *= w
+    b += a
+    return b
+
+
+def value_noise_t(q: np.ndarray, salt: int) -> np.ndarray:
+    """Trilinear value noise with smoothstep fade at ``q (3, N)`` float32 → ``(N,)`` float32 in [0, 1).
+
+    Lattice point ``(a, b, c)`` gets ``_mix32(a·M1 ^ salt ^ b·M2 ^ c·M3)``; the per-axis
+    products are shared between the corners ((i + 1)·M = i·M + M in wrapping arithmetic).
+    """
+    i, f = _lattice(q)
+    f *= f * (np.float32(3.0) - np.float32(2.0) * f)  # smoothstep fade, in place
+    s = np.uint32(salt & 0xFFFFFFFF)
+    ax = i[0] * _M1
+    hx = (ax ^ s, (ax + _M1) ^ s)
+    hy0 = i[1] * _M2
+    hy = (hy0, hy0 + _M2)
+    hz0 = i[2] * _M3
+    hz = (hz0, hz0 + _M3)
+    fx, fy, fz = f[0], f[1], f[2]
+
+    def edge(b: int, c: int) -> np.ndarray:  # lerp along x of the corners (0, b, c), (1, b, c)
+        yz = hy[b] ^ hz[c]
+        return _lerp_(_mix32(hx[0] ^ yz), _mix32(hx[1] ^ yz), fx)
+
+    x0 = _lerp_(edge(0, 0), edge(1, 0), fy)
+    x1 = _lerp_(edge(0, 1), edge(1, 1), fy)
+    return _lerp_(x0, x1, fz)
 
 
 def value_noise(p: np.ndarray, salt: int) -> np.ndarray:
-    """Trilinear value noise with smoothstep fade at ``p (N, 3)`` → ``(N,)`` float32 in [0, 1).
+    """:func:`value_noise_t` at points ``p (N, 3)`` → ``(N,)`` float32 in [0, 1)."""
+    return value_noise_t(np.ascontiguousarray(np.asarray(p, dtype=np.float32).reshape(-1, 3).T), salt)
 
-    Equal to hashing every lattice corner with :func:`_hash3`-style mixing; the per-axis
-    products are shared between corners ((i + 1)·M = i·M + M in wrapping arithmetic).
-    """
-    fl = np.floor(p)
-    i = fl.astype(np.int64).astype(np.uint32)
-    f = (p - fl).astype(np.float32)
-    f = f * f * (np.float32(3.0) - np.float32(2.0) * f)
-    hx0 = i[:, 0] * _M1 ^ np.uint32(salt & 0xFFFFFFFF)
-    hy0 = i[:, 1] * _M2
-    hz0 = i[:, 2] * _M3
-    hx = (hx0, (i[:, 0] + np.uint32(1)) * _M1 ^ np.uint32(salt & 0xFFFFFFFF))
-    hy = (hy0, hy0 + _M2)
-    hz = (hz0, hz0 + _M3)
-    fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
 
-    def corner(a, b, c):
-        return _mix32(hx[a] ^ hy[b] ^ hz[c])
-
-    def lerp(u, v, w):
-        return u + (v - u) * w
-
-    x00 = lerp(corner(0, 0, 0), corner(1, 0, 0), fx)
-    x10 = lerp(corner(0, 1, 0), corner(1, 1, 0), fx)
-    x01 = lerp(corner(0, 0, 1), corner(1, 0, 1), fx)
-    x11 = lerp(corner(0, 1, 1), corner(1, 1, 1), fx)
-    return lerp(lerp(x00, x10, fy), lerp(x01, x11, fy), fz)
+def fbm_t(q: np.ndarray, salt: int, octaves: int = 3) -> np.ndarray:
+    """Fractal sum of value noise at ``q (3, N)`` float32, normalised to about [0, 1]."""
+    out = np.zeros(q.shape[1], dtype=np.float32)
+    amp, norm = 1.0, 0.0
+    for o in range(octaves):
+        n = value_noise_t(q * np.float32(2.0**o) if o else q, salt + 7919 * o)
+        n *= np.float32(amp)
+        out += n
+        norm += amp
+        amp *= 0.5
+    out *= np.float32(1.0 / norm)
+    return out
 
 
 def fbm(p: np.ndarray, salt: int, octaves: int = 3) -> np.ndarray:
-    """Fractal sum of value noise, normalised to about [0, 1]."""
-    out = np.zeros(len(p), dtype=np.float32)
-    amp, norm = 1.0, 0.0
-    for o in range(octaves):
-        out += np.float32(amp) * value_noise(p * (2.0**o), salt + 7919 * o)
-        norm += amp
-        amp *= 0.5
-    return out / np.float32(norm)
+    """:func:`fbm_t` at points ``p (N, 3)`` → ``(N,)`` float32."""
+    return fbm_t(np.ascontiguousarray(np.asarray(p, dtype=np.float32).reshape(-1, 3).T), salt, octaves)
+
+
+def _affine_t(pt: np.ndarray, M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``M @ p + b`` for ``pt (3, N)`` float32 → ``(3, N)`` float32, without BLAS (no threads)."""
+    M = np.asarray(M, dtype=np.float32)
+    b = np.asarray(b, dtype=np.float32)
+    out = np.empty_like(pt)
+    tmp = np.empty_like(pt[0])
+    for k in range(3):
+        row = out[k]
+        np.multiply(pt[0], M[k, 0], out=row)
+        np.multiply(pt[1], M[k, 1], out=tmp)
+        row += tmp
+        np.multiply(pt[2], M[k, 2], out=tmp)
+        row += tmp
+        row += b[k]
+    return out
 
 
 def random_palette(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -136,55 +179,91 @@ class SolidTexture:
     detail_frequency: float = 60.0
     salt: int = 0
 
+    def _palette_rows(self) -> np.ndarray:
+        """The palette as rows ``(3, K)`` float32 (one row per channel, for 1-D gathers)."""
+        return np.ascontiguousarray(np.asarray(self.palette, dtype=np.float32).T)
+
     def _mix(self, t: np.ndarray) -> np.ndarray:
-        """Palette lookup at ``t ∈ [0, 1]`` with linear blending between neighbours."""
-        k = len(self.palette)
-        x = np.clip(t, 0.0, 1.0) * (k - 1)
-        i0 = np.clip(np.floor(x).astype(np.int64), 0, k - 2) if k > 1 else np.zeros(len(t), np.int64)
+        """Palette lookup at ``t ∈ [0, 1]`` ``(N,)`` with linear blending between neighbours → rows ``(3, N)`` float32."""
+        pal = self._palette_rows()
+        k = pal.shape[1]
         if k == 1:
-            return np.repeat(self.palette[:1], len(t), axis=0)
-        w = (x - i0)[:, None]
-        return self.palette[i0] * (1 - w) + self.palette[i0 + 1] * w
+            return np.repeat(pal, len(t), axis=1)
+        x = np.clip(t, 0.0, 1.0)
+        x *= np.float32(k - 1)
+        i0 = np.minimum(x.astype(np.int32), k - 2)  # x ≥ 0: truncation is the floor
+        w = x - i0
+        step = pal[:, 1:] - pal[:, :-1]
+        col = np.empty((3, len(t)), dtype=np.float32)
+        for c in range(3):
+            np.take(step[c], i0, out=col[c])
+            col[c] *= w
+            col[c] += pal[c].take(i0)
+        return col
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        q = (p @ self.rotation.T) * self.frequency + self.offset
+        """Albedo ``(N, 3)`` float32 at object-frame ``points (N, 3)``."""
+        p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        return np.ascontiguousarray(self.eval_t(np.ascontiguousarray(p.T)).T)
+
+    def eval_t(self, pt: np.ndarray) -> np.ndarray:
+        """Albedo as rows ``(3, N)`` float32 at points given as rows ``pt (3, N)`` float32 (the renderer's layout)."""
         kind = self.kind
+        q = _affine_t(pt, np.asarray(self.rotation) * self.frequency, self.offset)
         if kind == "noise":
-            t = fbm(q, self.salt, 3)
-            t = 0.5 + (t - 0.5) * 2.2  # stretch contrast: fBm clusters around 0.5
+            t = fbm_t(q, self.salt, 3)
+            t -= np.float32(0.5)
+            t *= np.float32(2.2)  # stretch contrast: fBm clusters around 0.5
+            t += np.float32(0.5)
             col = self._mix(t)
         elif kind == "stripes":
-            warp = 1.5 * fbm(q * 0.5, self.salt + 1, 2)
-            t = 0.5 + 0.5 * np.sin(2 * math.pi * q[:, 0] + warp * 2 * math.pi)
-            col = self._mix(np.clip((t - 0.5) * 4 + 0.5, 0, 1))
+            warp = fbm_t(q * np.float32(0.5), self.salt + 1, 2)
+            warp *= np.float32(1.5)
+            warp += q[0]
+            warp *= np.float32(2 * math.pi)
+            t = np.sin(warp)
+            t *= np.float32(2.0)  # (0.5 + 0.5 sin − 0.5)·4 + 0.5
+            t += np.float32(0.5)
+            col = self._mix(t)
         elif kind == "checker":
-            c = np.floor(q).astype(np.int64).sum(axis=1) & 1
-            col = self.palette[np.minimum(c * (len(self.palette) - 1), len(self.palette) - 1)]
+            c = np.floor(q).astype(np.int64).sum(axis=0) & 1
+            pal = self._palette_rows()
+            col = pal[:, np.minimum(c * (pal.shape[1] - 1), pal.shape[1] - 1)]
         elif kind == "marble":
-            n = fbm(q, self.salt + 2, 3)
-            t = 0.5 + 0.5 * np.sin(2 * math.pi * (q[:, 0] * 0.5 + 2.5 * n))
-            col = self._mix(t**0.7)
+            n = fbm_t(q, self.salt + 2, 3)
+            n *= np.float32(2.5)
+            n += q[0] * np.float32(0.5)
+            n *= np.float32(2 * math.pi)
+            t = np.sin(n)
+            t *= np.float32(0.5)
+            t += np.float32(0.5)
+            col = self._mix(t ** np.float32(0.7))
         elif kind == "dots":
             cell = np.floor(q)
             ci = cell.astype(np.int64)
-            jit = np.stack([_hash3(ci[:, 0], ci[:, 1], ci[:, 2], self.salt + 11 + a) for a in range(3)], axis=1)
-            local = q - cell - (0.3 + 0.4 * jit)
-            rad = 0.18 + 0.14 * _hash3(ci[:, 0], ci[:, 1], ci[:, 2], self.salt + 17)
-            inside = _length(local) < rad
-            pick = 1 + (_hash3(ci[:, 0], ci[:, 1], ci[:, 2], self.salt + 23) * (len(self.palette) - 1)).astype(np.int64)
-            pick = np.minimum(pick, len(self.palette) - 1)
-            col = np.where(inside[:, None], self.palette[pick], self.palette[0])
+            jit = np.stack([_hash3(ci[0], ci[1], ci[2], self.salt + 11 + a) for a in range(3)]).astype(np.float32)
+            local = q - cell - (np.float32(0.3) + np.float32(0.4) * jit)
+            rad = 0.18 + 0.14 * _hash3(ci[0], ci[1], ci[2], self.salt + 17)
+            inside = np.sqrt(np.einsum("ij,ij->j", local, local)) < rad
+            pal = self._palette_rows()
+            pick = 1 + (_hash3(ci[0], ci[1], ci[2], self.salt + 23) * (pal.shape[1] - 1)).astype(np.int64)
+            pick = np.minimum(pick, pal.shape[1] - 1)
+            col = np.where(inside[None, :], pal[:, pick], pal[:, :1])
         elif kind == "cells":
             ci = np.floor(q).astype(np.int64)
-            pick = (_hash3(ci[:, 0], ci[:, 1], ci[:, 2], self.salt + 29) * len(self.palette)).astype(np.int64)
-            col = self.palette[np.minimum(pick, len(self.palette) - 1)]
+            pal = self._palette_rows()
+            pick = (_hash3(ci[0], ci[1], ci[2], self.salt + 29) * pal.shape[1]).astype(np.int64)
+            col = pal[:, np.minimum(pick, pal.shape[1] - 1)]
         else:
             raise ValueError(f"unknown texture kind {kind!r}")
         if self.detail > 0:
-            d = value_noise(p * self.detail_frequency + self.offset * 3.1, self.salt + 31)
-            col = col * (1.0 - self.detail + 2.0 * self.detail * d)[:, None]
-        return np.clip(col, 0.0, 1.0)
+            qd = pt * np.float32(self.detail_frequency)
+            qd += (np.asarray(self.offset) * 3.1).astype(np.float32)[:, None]
+            d = value_noise_t(qd, self.salt + 31)
+            d *= np.float32(2.0 * self.detail)
+            d += np.float32(1.0 - self.detail)
+            col *= d[None, :]
+        return np.clip(col, 0.0, 1.0, out=col)
 
 
 def _length(v: np.ndarray) -> np.ndarray:
