@@ -5,13 +5,22 @@ The pipeline (:func:`estimate_poses`) is COLMAP's, tuned for what this project f
 background (FACTS §5):
 
 1. SIFT extraction with one shared camera (``CameraMode.SINGLE``; SIMPLE_PINHOLE or
-   SIMPLE_RADIAL, or fixed known intrinsics), affine-shape estimation and domain-size
-   pooling (more repeatable features under the large viewpoint changes between views), up
-   to 16k features; the alpha channel of RGBA images, slightly eroded, becomes COLMAP's
-   feature mask so that no keypoint sits on the background or straddles the silhouette.
-2. Exhaustive matching (every pair: there are at most a few hundred) with guided matching.
-3. Incremental mapping into one model with thresholds loosened for few views
-   (``init_min_num_inliers=30``, ``abs_pose_min_num_inliers=15``, ``init_min_tri_angle=4°``).
+   SIMPLE_RADIAL, or fixed known intrinsics) and affine-shape estimation (more repeatable
+   features under the large viewpoint changes between views), up to 8k features; the
+   alpha channel of RGBA images, slightly eroded, becomes COLMAP's feature mask so that no
+   keypoint sits on the background or straddles the silhouette. Domain-size pooling is
+   off: on the procedural objects it tripled extraction time and, like guided matching,
+   let repetitive textures produce wrong but self-consistent models.
+2. Exhaustive matching (every pair: there are at most a few hundred), ratio test 0.8,
+   no guided matching.
+3. Incremental mapping with thresholds loosened for few views (``init_min_num_inliers=30``,
+   ``abs_pose_min_num_inliers=15``, ``init_min_tri_angle=4°``), several models per run (a
+   start that leads nowhere does not end the run), one run when it registers every view
+   the verified pairs connect, more seeds only while they register more; views that are
+   connected but left over get a second pass with relaxed absolute-pose thresholds.
+4. A model check independent of the mapper: the model's poses must explain the verified
+   two-view matches (epipolar consistency, :class:`_ViewGraph`); a view whose own matches
+   disagree is dropped, and a model that fails is reported (``report["check"]``).
 
 Views that do not register are reported as dropped; fewer than two registered views raise
 :class:`PoseEstimationError`, which callers catch to fall back to the uncalibrated route.
@@ -64,13 +73,23 @@ class ColmapOptions:
         enhance_contrast: equalise local contrast (CLAHE) before feature extraction.
         grey: how SIFT's grey image is made: ``"luminance"`` (COLMAP's) or ``"pca"`` (the
             objects' principal colour axis, shared by all views: keeps hue-only contrast).
-        max_num_features, estimate_affine_shape, domain_size_pooling, peak_threshold: SIFT.
-        guided_matching, max_num_matches: matching.
-        init_min_num_inliers, abs_pose_min_num_inliers, init_min_tri_angle, min_model_size,
-        abs_pose_max_error, filter_max_reproj_error: incremental mapper thresholds.
-        mapper_trials: incremental mapping runs from different seeds (the best model is
-            kept; it stops early once two runs agree), plus one with looser initialisation
-            if views remain unregistered.
+        max_num_features, estimate_affine_shape, domain_size_pooling, peak_threshold,
+        first_octave: SIFT (``first_octave=-1`` upsamples: the fine texture needs it).
+        guided_matching, max_num_matches, max_ratio: matching.
+        init_min_num_inliers, abs_pose_min_num_inliers, abs_pose_min_inlier_ratio,
+        init_min_tri_angle, min_model_size, abs_pose_max_error, filter_max_reproj_error:
+            incremental mapper thresholds.
+        mapper_trials: at most this many incremental mapping runs from different seeds
+            (one when it registers every connected view; more only while they register
+            more), plus one with looser initialisation if no model passes the check.
+        relaxed_pass: continue the best model with relaxed absolute-pose thresholds when
+            connected views are left over.
+        min_consistency, min_points_per_view, check_max_error_px: the model check: the
+            fraction of verified matches between registered views within
+            ``check_max_error_px`` of the model's epipolar geometry, and the mean number of
+            3D points per view, that a model needs to pass.
+        min_view_consistency: views whose own verified matches agree less than this are
+            de-registered (reported in ``report["check"]["rejected"]``).
         num_threads: −1 for all cores. seed: COLMAP's random seed (for repeatable runs).
         keep_database: also write COLMAP's ``database.db`` into the output folder.
         verbose: let COLMAP log to stderr.
@@ -85,19 +104,27 @@ class ColmapOptions:
     background: int = 128
     enhance_contrast: bool = False
     grey: str = "pca"
-    max_num_features: int = 16384
+    max_num_features: int = 8192
     estimate_affine_shape: bool = True
-    domain_size_pooling: bool = True
+    domain_size_pooling: bool = False
     peak_threshold: float = 0.002
-    guided_matching: bool = True
+    first_octave: int = -1
+    guided_matching: bool = False
     max_num_matches: int = 32768
+    max_ratio: float = 0.8
     init_min_num_inliers: int = 30
     abs_pose_min_num_inliers: int = 15
+    abs_pose_min_inlier_ratio: float = 0.25
     init_min_tri_angle: float = 4.0
     min_model_size: int = 2
     abs_pose_max_error: float = 12.0
     filter_max_reproj_error: float = 4.0
     mapper_trials: int = 3
+    relaxed_pass: bool = True
+    min_consistency: float = 0.96
+    min_view_consistency: float = 0.7
+    min_points_per_view: float = 40.0
+    check_max_error_px: float = 2.0
     num_threads: int = -1
     seed: int = 0
     keep_database: bool = False
@@ -195,13 +222,13 @@ def _prepare_images(images: Sequence[Path], work: Path, options: ColmapOptions) 
     if options.grey == "pca":
         rgbs = _pca_grey(rgbs, masks)
     for name, rgb in zip(names, rgbs):
-        Image.fromarray(rgb).save(work / "images" / name)
+        Image.fromarray(rgb).save(work / "images" / name, compress_level=1)  # read once: fast beats small
     if any_mask:
         (work / "masks").mkdir()
         for name, mask in zip(names, masks):
             m = np.full((size[1], size[0]), 255, np.uint8) if mask is None else (mask * 255).astype(np.uint8)
             # COLMAP looks for <mask_path>/<image name>.png; black pixels get no features.
-            Image.fromarray(m).save(work / "masks" / f"{name}.png")
+            Image.fromarray(m).save(work / "masks" / f"{name}.png", compress_level=1)
     return names, size, any_mask
 
 
@@ -250,86 +277,278 @@ def _known_camera(options: ColmapOptions, size: tuple[int, int]) -> tuple[str, s
     return "PINHOLE", f"{fx!r},{fy!r},{cx!r},{cy!r}"
 
 
+def _extract_features(db_path: Path, work: Path, names: list[str], known: tuple[str, str] | None, has_masks: bool, size: tuple[int, int], options: ColmapOptions) -> None:
+    """SIFT features of ``work/images`` into a new database, one shared camera."""
+    import pycolmap
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model, reader.camera_params = known if known else (options.camera_model, "")
+    if has_masks:
+        reader.mask_path = str(work / "masks")
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = options.num_threads
+    extraction.max_image_size = max(size)
+    sift = extraction.sift
+    sift.max_num_features = options.max_num_features
+    sift.estimate_affine_shape = options.estimate_affine_shape
+    sift.domain_size_pooling = options.domain_size_pooling
+    sift.peak_threshold = options.peak_threshold
+    sift.first_octave = options.first_octave
+    pycolmap.extract_features(db_path, work / "images", image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+
+
+def _match_features(db_path: Path, options: ColmapOptions) -> None:
+    """Exhaustive matching and two-view geometric verification of every image pair."""
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = options.num_threads
+    matching.guided_matching = options.guided_matching
+    matching.max_num_matches = options.max_num_matches
+    matching.sift.max_ratio = options.max_ratio
+    pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
+
+
+
 def _plausible_focal(rec, size: tuple[int, int]) -> bool:
     """False for the degenerate two-view solutions whose focal length ran away (f ≫ image size)."""
     f = float(next(iter(rec.cameras.values())).mean_focal_length())
-    return 0.2 <= f / max(size) <= 5.0
+    return 0.35 <= f / max(size) <= 3.5
+
+
+class _ViewGraph:
+    """The verified matches of COLMAP's database, to judge models independently of the mapper.
+
+    ``pairs`` holds, for every image pair that passed two-view verification, the pixel
+    coordinates of its inlier matches in both images.
+    """
+
+    def __init__(self, db_path: Path, min_num_inliers: int = 15):
+        import pycolmap
+
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            self.names = {im.image_id: im.name for im in db.read_all_images()}
+            keypoints = {i: np.asarray(db.read_keypoints(i))[:, :2].astype(np.float64) for i in self.names}
+            pair_ids, geometries = db.read_two_view_geometries()
+        finally:
+            db.close()
+        self.pairs: list[tuple[str, str, np.ndarray, np.ndarray]] = []
+        for pid, geometry in zip(pair_ids, geometries):
+            m = np.asarray(geometry.inlier_matches)
+            if len(m) < min_num_inliers:
+                continue
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            self.pairs.append((self.names[a], self.names[b], keypoints[a][m[:, 0]], keypoints[b][m[:, 1]]))
+
+    def largest_component(self) -> int:
+        """Views in the largest connected component of the verified pairs: no model can hold more."""
+        parent = {n: n for n in self.names.values()}
+
+        def root(x: str) -> str:
+            while parent[x] != x:
+                parent[x] = parent[parent[x]]
+                x = parent[x]
+            return x
+
+        for a, b, _, _ in self.pairs:
+            parent[root(a)] = root(b)
+        roots = [root(n) for n in parent]
+        return max(roots.count(r) for r in set(roots)) if roots else 0
+
+    def pair_consistency(self, rec, max_error_px: float) -> dict[tuple[str, str], tuple[int, int]]:
+        """``{(a, b): (inlier matches, explained)}`` for the verified pairs of registered views.
+
+        A match is explained when its Sampson distance to the epipolar geometry of the
+        *model's* two poses is below ``max_error_px``.
+        """
+        images = {im.name: im for im in rec.images.values() if im.has_pose}
+        out = {}
+        for a, b, xa, xb in self.pairs:
+            if a not in images or b not in images:
+                continue
+            ia, ib = images[a], images[b]
+            ua = np.c_[np.asarray(ia.camera.cam_from_img(xa)), np.ones(len(xa))]
+            ub = np.c_[np.asarray(ib.camera.cam_from_img(xb)), np.ones(len(xb))]
+            rel = ib.cam_from_world() * ia.cam_from_world().inverse()
+            t = np.asarray(rel.translation, dtype=np.float64)
+            E = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]) @ np.asarray(rel.rotation.matrix())
+            Ea, Eb = ua @ E.T, ub @ E
+            num = np.einsum("ij,ij->i", ub, Ea) ** 2
+            den = Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Eb[:, 0] ** 2 + Eb[:, 1] ** 2
+            focal = 0.5 * (ia.camera.mean_focal_length() + ib.camera.mean_focal_length())
+            out[(a, b)] = (len(xa), int((np.sqrt(num / np.maximum(den, 1e-300)) * focal < max_error_px).sum()))
+        return out
+
+    def consistency(self, rec, max_error_px: float) -> tuple[float, dict[str, float]]:
+        """How well ``rec`` explains the verified matches between its registered views.
+
+        The fraction of the inlier matches of all verified pairs of registered views that
+        the model's poses explain (:meth:`pair_consistency`). A right model explains nearly
+        all of them (≥ 0.98 on the procedural objects); a wrong but self-consistent one,
+        built on a subset of the matches (repetitive texture, symmetric shapes), leaves
+        whole pairs unexplained (0.78–0.95 measured). Returns the overall fraction and one
+        per registered view (1.0 for a view without verified pairs).
+        """
+        names = [im.name for im in rec.images.values() if im.has_pose]
+        per_view = {n: [0, 0] for n in names}
+        for (a, b), (n, ok) in self.pair_consistency(rec, max_error_px).items():
+            for v in (a, b):
+                per_view[v][0] += n
+                per_view[v][1] += ok
+        total, good = sum(t for t, _ in per_view.values()), sum(g for _, g in per_view.values())
+        return (good / total if total else 0.0), {n: (g / t if t else 1.0) for n, (t, g) in per_view.items()}
+
+
+def _pipeline_options(options: ColmapOptions, known: bool, seed: int, init_inliers: int, init_angle: float, relaxed: bool = False):
+    import pycolmap
+
+    pipe = pycolmap.IncrementalPipelineOptions()
+    # Several models per run: a start whose initial pair leads nowhere (two views, nothing
+    # else registers) is kept as a model of its own and the mapper starts again elsewhere,
+    # instead of ending the run there.
+    pipe.multiple_models = not relaxed
+    pipe.max_num_models = 3
+    pipe.min_model_size = max(3, options.min_model_size)
+    pipe.num_threads = options.num_threads
+    pipe.random_seed = seed
+    pipe.extract_colors = False  # colours come last, from the final model only
+    m = pipe.mapper
+    m.init_min_num_inliers = init_inliers
+    m.init_min_tri_angle = init_angle
+    m.abs_pose_min_num_inliers = options.abs_pose_min_num_inliers
+    m.abs_pose_min_inlier_ratio = options.abs_pose_min_inlier_ratio
+    m.abs_pose_max_error = options.abs_pose_max_error
+    m.filter_max_reproj_error = options.filter_max_reproj_error
+    m.random_seed = seed
+    if relaxed:
+        m.abs_pose_min_num_inliers = max(6, options.abs_pose_min_num_inliers // 2)
+        m.abs_pose_min_inlier_ratio = options.abs_pose_min_inlier_ratio / 2
+        m.max_reg_trials = 6
+    if known and not options.refine_intrinsics:
+        pipe.ba_refine_focal_length = False
+        pipe.ba_refine_extra_params = False
+        pipe.ba_refine_principal_point = False
+        m.abs_pose_refine_focal_length = False
+        m.abs_pose_refine_extra_params = False
+    pipe.mapper = m
+    return pipe
 
 
 def _map(db_path: Path, work: Path, options: ColmapOptions, known: bool, n_images: int, size: tuple[int, int]):
-    """Incremental mapping from several random starts; the best model wins.
+    """Incremental mapping from one or more random starts; the best checked model wins.
 
-    With few views the initial pair decides everything, and on repetitive textures some
-    starts converge to a wrong, self-consistent model whose mean reprojection error is
-    clearly higher (≈0.75 px against ≈0.58 px for the right one on the procedural objects)
-    while registering just as many views. Mapping is cheap next to feature extraction, so
-    up to ``mapper_trials`` seeds are run (stopping once two complete models agree within
-    0.5°), plus one with looser initialisation thresholds if views remain unregistered. Returns ``(best reconstruction or None, trials)``; the best has
-    a plausible focal length, then the most registered views, then the lowest mean
-    reprojection error.
+    Every model is checked against the verified matches (:meth:`_ViewGraph.consistency`,
+    and at least ``min_points_per_view`` points per view): with few views the initial pair
+    decides everything, and on repetitive textures some starts converge to a wrong,
+    self-consistent model that registers just as many views. The runs stop at the first
+    model with a plausible focal length that passes the check and holds every view the
+    verified pairs connect (:meth:`_ViewGraph.largest_component`), or once another seed
+    registers no more views than the last (the rest are out of reach: the thin objects'
+    two sides, say); up to ``mapper_trials`` seeds, then one start with looser
+    initialisation thresholds if no model passed. If the best model still misses connected
+    views, one more pass with relaxed absolute-pose thresholds continues it (views it adds
+    wrongly are rejected again, :func:`_reject_inconsistent_views`).
+
+    Returns ``(best reconstruction or None, trials, check)``: the best has a plausible
+    focal length, then passes the check, then has the most registered views, then the
+    highest consistency; ``check`` holds ``connected_views``, ``rejected`` (views
+    de-registered by the check), ``consistency``, ``points_per_view``, ``passed`` and
+    ``view_consistency``.
     """
     import pycolmap
 
+    graph = _ViewGraph(db_path)
+    reachable = graph.largest_component()
     n_trials = max(1, options.mapper_trials)
     schedule = [(options.init_min_num_inliers, options.init_min_tri_angle, options.seed + k) for k in range(n_trials)]
     schedule.append((max(15, options.init_min_num_inliers // 2), options.init_min_tri_angle / 2, options.seed + n_trials))
-    best, best_key, trials, complete = None, None, [], []
+    best, best_key, best_dir, trials = None, None, None, []
+
+    def judge(rec, trial: dict) -> tuple:
+        n = rec.num_reg_images()
+        plausible = _plausible_focal(rec, size) if n else False
+        score, _ = graph.consistency(rec, options.check_max_error_px) if n >= 2 else (0.0, {})
+        err = float(rec.compute_mean_reprojection_error()) if n else float("inf")
+        per_view = float(rec.compute_mean_observations_per_reg_image()) if n else 0.0
+        ok = score >= options.min_consistency and per_view >= options.min_points_per_view
+        trial.update(registered=n, plausible_focal=plausible, consistency=score, points_per_view=per_view, consistent=ok, mean_reprojection_error=err)
+        return (plausible, ok, n, score)
+
+    def good(key) -> bool:
+        return key is not None and key[:2] == (True, True)
+
     for k, (init_inliers, init_angle, seed) in enumerate(schedule):
-        pipe = pycolmap.IncrementalPipelineOptions()
-        pipe.multiple_models = False
-        pipe.min_model_size = options.min_model_size
-        pipe.num_threads = options.num_threads
-        pipe.random_seed = seed
-        pipe.extract_colors = True
-        m = pipe.mapper
-        m.init_min_num_inliers = init_inliers
-        m.init_min_tri_angle = init_angle
-        m.abs_pose_min_num_inliers = options.abs_pose_min_num_inliers
-        m.abs_pose_max_error = options.abs_pose_max_error
-        m.filter_max_reproj_error = options.filter_max_reproj_error
-        m.random_seed = seed
-        if known and not options.refine_intrinsics:
-            pipe.ba_refine_focal_length = False
-            pipe.ba_refine_extra_params = False
-            pipe.ba_refine_principal_point = False
-            m.abs_pose_refine_focal_length = False
-            m.abs_pose_refine_extra_params = False
-        pipe.mapper = m
+        if k == n_trials and good(best_key):
+            break  # the looser start is only for runs that found no model passing the check
+        before = best_key
         out = work / f"sparse{k}"
         out.mkdir()
         pycolmap.set_random_seed(seed)
-        recs = pycolmap.incremental_mapping(db_path, work / "images", out, options=pipe)
+        recs = pycolmap.incremental_mapping(db_path, work / "images", out, options=_pipeline_options(options, known, seed, init_inliers, init_angle))
+        for idx, rec in recs.items():
+            trial = {"seed": seed, "init_min_num_inliers": init_inliers, "init_min_tri_angle": init_angle}
+            key = judge(rec, trial)
+            trials.append(trial)
+            if key[2] >= 2 and (best_key is None or key > best_key):
+                best, best_key, best_dir = rec, key, out / str(idx)
+        if good(best_key) and best_key[2] >= reachable:
+            break  # a checked model with every connected view: other starts cannot do better
+        if k >= 1 and good(before) and best_key[2] <= before[2]:
+            break  # another start registered no more views: the rest are out of the mapper's reach
+
+    if good(best_key) and best_key[2] < reachable and options.relaxed_pass:
+        # Views that are connected by verified pairs but did not register: continue the
+        # best model with looser absolute-pose thresholds.
+        out = work / "sparse_relaxed"
+        out.mkdir()
+        if not (best_dir / "images.bin").exists():
+            best_dir.mkdir(parents=True, exist_ok=True)
+            best.write(str(best_dir))
+        recs = pycolmap.incremental_mapping(db_path, work / "images", out, input_path=best_dir,
+                                            options=_pipeline_options(options, known, options.seed, options.init_min_num_inliers, options.init_min_tri_angle, relaxed=True))
         for rec in recs.values():
-            n = rec.num_reg_images()
-            plausible = _plausible_focal(rec, size) if n else False
-            err = float(rec.compute_mean_reprojection_error()) if n else float("inf")
-            trials.append({"seed": seed, "init_min_num_inliers": init_inliers, "init_min_tri_angle": init_angle, "registered": n, "plausible_focal": plausible, "mean_reprojection_error": err})
-            key = (plausible, n, -err)
-            if n >= 2 and (best_key is None or key > best_key):
+            trial = {"seed": options.seed, "relaxed": True, "rejected": _reject_inconsistent_views(rec, graph, options)}
+            key = judge(rec, trial)
+            trials.append(trial)
+            if key > best_key:
                 best, best_key = rec, key
-            if plausible and n == n_images:
-                complete.append(rec)
-        if len(complete) >= 2 and _models_agree(complete[-1], complete[-2]):
-            break  # two independent starts found the same complete model: no need for more
-        if k == n_trials - 1 and best is not None and best_key[0] and best_key[1] == n_images:
-            break  # the looser last trial is only for incomplete models
-    return best, trials
+
+    check: dict[str, Any] = {"connected_views": reachable, "rejected": []}
+    if best is not None:
+        check["rejected"] = _reject_inconsistent_views(best, graph, options)
+        score, per_view = graph.consistency(best, options.check_max_error_px)
+        per_image = float(best.compute_mean_observations_per_reg_image())
+        check.update(consistency=score, points_per_view=per_image,
+                     passed=bool(score >= options.min_consistency and per_image >= options.min_points_per_view and _plausible_focal(best, size)),
+                     view_consistency={n: round(c, 4) for n, c in sorted(per_view.items())})
+    return best, trials, check
 
 
-def _models_agree(a, b, max_deg: float = 0.5) -> bool:
-    """Whether two complete reconstructions give the same cameras up to a similarity."""
-    from calib.align import align_cameras
+def _reject_inconsistent_views(rec, graph: _ViewGraph, options: ColmapOptions) -> list[str]:
+    """De-register the views of ``rec`` whose verified matches the model does not explain.
 
-    ca, na = cameras_from_reconstruction(a, dtype=torch.float64)
-    cb, nb = cameras_from_reconstruction(b, dtype=torch.float64)
-    if sorted(na) != sorted(nb) or len(na) < 3:
-        return False
-    cb = cb[torch.tensor([nb.index(x) for x in na])]
-    try:
-        _, _, err = align_cameras(ca, cb)
-    except ValueError:
-        return False
-    return err["max_rotation_deg"] < max_deg
+    A view placed wrongly (typically one registered on a handful of 2D–3D matches) leaves
+    its own verified matches unexplained (consistency below ``min_view_consistency``:
+    measured 0.10 for a view tilted by 5°, 0.52 for one registered by the relaxed pass
+    122° off, ≥ 0.8 for right ones) while the rest of the model is fine: it is dropped
+    rather than handed out with a wrong pose. Errors that move points along their epipolar
+    lines are seen less (a view panned by 5° between views at the same height: 0.62).
+    Views are dropped worst first, one at a time, never below two. Returns their names.
+    """
+    rejected: list[str] = []
+    while True:
+        # Worst first, one at a time: a wrong view also drags down the views it shares
+        # matches with, which recover once it is gone.
+        _, per_view = graph.consistency(rec, options.check_max_error_px)
+        worst = min(per_view, key=per_view.get, default=None)
+        if worst is None or per_view[worst] >= options.min_view_consistency or len(per_view) <= 2:
+            return sorted(rejected)
+        for image in list(rec.images.values()):
+            if image.name == worst and image.has_pose:
+                rec.deregister_frame(image.frame_id)
+        rejected.append(worst)
 
 
 def _database_stats(db_path: Path, names: list[str]) -> dict:
@@ -411,40 +630,29 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
     parent = Path(out_dir).parent if out_dir is not None else None
     if parent is not None:
         parent.mkdir(parents=True, exist_ok=True)
+    cpu_times: dict[str, float] = {}
+
+    def phase(name: str, since: float, cpu_since: float) -> tuple[float, float]:
+        now, cpu_now = time.perf_counter(), time.process_time()
+        times[name], cpu_times[name] = now - since, cpu_now - cpu_since
+        return now, cpu_now
+
     with tempfile.TemporaryDirectory(prefix="p2v-colmap-") as tmp:
         work = Path(tmp)
+        mark = (t0, time.process_time())
         names, size, has_masks = _prepare_images(images, work, options)
         name_to_path = dict(zip(names, images))
         db_path = work / "database.db"
-
-        reader = pycolmap.ImageReaderOptions()
         known = _known_camera(options, size)
-        reader.camera_model, reader.camera_params = known if known else (options.camera_model, "")
-        if has_masks:
-            reader.mask_path = str(work / "masks")
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = options.num_threads
-        extraction.max_image_size = max(size)
-        sift = extraction.sift
-        sift.max_num_features = options.max_num_features
-        sift.estimate_affine_shape = options.estimate_affine_shape
-        sift.domain_size_pooling = options.domain_size_pooling
-        sift.peak_threshold = options.peak_threshold
-        pycolmap.extract_features(db_path, work / "images", image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
-        times["extract"] = time.perf_counter() - t0
-
-        t1 = time.perf_counter()
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = options.num_threads
-        matching.guided_matching = options.guided_matching
-        matching.max_num_matches = options.max_num_matches
-        pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
-        times["match"] = time.perf_counter() - t1
-
-        t2 = time.perf_counter()
-        rec, trials = _map(db_path, work, options, known is not None, len(names), size)
-        times["map"] = time.perf_counter() - t2
+        mark = phase("prepare", *mark)
+        _extract_features(db_path, work, names, known, has_masks, size, options)
+        mark = phase("extract", *mark)
+        _match_features(db_path, options)
+        mark = phase("match", *mark)
+        rec, trials, check = _map(db_path, work, options, known is not None, len(names), size)
+        if rec is not None and rec.num_reg_images() >= 2:
+            rec.extract_colors_for_all_images(str(work / "images"))
+        mark = phase("map", *mark)
 
         stats = _database_stats(db_path, names)
         n_reg = rec.num_reg_images() if rec is not None else 0
@@ -455,11 +663,12 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
             "camera": known[0] if known else options.camera_model,
             "known_intrinsics": known is not None,
             "mapper_trials": trials,
+            "check": check,
             **stats,
         }
         if n_reg < 2:
             feats = list(stats["features"].values())
-            report.update(registered=[], dropped=names, seconds=time.perf_counter() - t0, timings=times)
+            report.update(registered=[], dropped=names, seconds=time.perf_counter() - t0, timings=times, cpu_timings=cpu_times)
             raise PoseEstimationError(
                 f"structure from motion registered {n_reg} of {len(names)} views (need 2): "
                 f"features per image median {int(np.median(feats))} (min {min(feats)}), "
@@ -485,6 +694,7 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
             camera_params={"model": cam.model.name, "params": [float(x) for x in cam.params], "width": int(cam.width), "height": int(cam.height)},
             options={k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(options).items()},
             timings=times,
+            cpu_timings=cpu_times,
         )
 
         written = None

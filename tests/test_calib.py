@@ -354,31 +354,35 @@ def cams_meta_elevations(cams: Cameras) -> list[float]:
 # ----------------------------------------------------------------------------- COLMAP
 
 
-@pytest.fixture(scope="module")
-def rendered_views(tmp_path_factory):
-    """12 R2N2-distributed views at 512² of a procedural chair, PNG files + GT cameras.
+def render_views(folder, category: str, seed: int, n_views: int = 12):
+    """``n_views`` R2N2-distributed views at 512² of a procedural object, PNG files + GT cameras.
 
     The fine detail layer of the procedural textures is strengthened (contrast 0.8, 100
-    cycles per unit): with the stock contrast (0.25–0.45) SIFT finds only ~100–500 features
+    cycles per unit): with the stock contrast (0.25–0.45) SIFT finds only ~150–900 features
     per view on most objects, too few for 12 views 30° apart (scripts/bench_poses.py).
     """
-    pytest.importorskip("pycolmap")
     synth = pytest.importorskip("p2v.synth")
     from PIL import Image
 
-    obj = synth.make_object("car", 4)
+    obj = synth.make_object(category, seed)
     for tex in obj.textures:
         tex.detail, tex.detail_frequency = 0.8, 100.0
-    rng = np.random.default_rng(4)
-    cams = r2n2_cameras(synth.sample_r2n2_metadata(rng, 12), 512)
-    folder = tmp_path_factory.mktemp("views")
+    rng = np.random.default_rng(seed)
+    cams = r2n2_cameras(synth.sample_r2n2_metadata(rng, n_views), 512)
     images = []
-    for v in range(12):
+    for v in range(n_views):
         R = cams.R[v].double().numpy()
         im = synth.render_view(obj, cams.K[v].double().numpy(), R, cams.t[v].double().numpy(), 512, 512, synth.random_light(rng, R))
         images.append(im)
         Image.fromarray(im).save(folder / f"{v:02d}.png")
     return folder, images, cams
+
+
+@pytest.fixture(scope="module")
+def rendered_views(tmp_path_factory):
+    """12 views of a procedural car (see :func:`render_views`)."""
+    pytest.importorskip("pycolmap")
+    return render_views(tmp_path_factory.mktemp("views"), "car", 4)
 
 
 def test_colmap_registers_all_views_of_a_textured_object(rendered_views, tmp_path):
@@ -387,8 +391,11 @@ def test_colmap_registers_all_views_of_a_textured_object(rendered_views, tmp_pat
     folder, _, gt = rendered_views
     paths = sorted(folder.glob("*.png"))
     # One thread: COLMAP is repeatable then (with several, runs differ even with a fixed seed).
-    res = estimate_poses(paths, tmp_path / "out", ColmapOptions(num_threads=1))
+    res = estimate_poses(paths, tmp_path / "out", ColmapOptions(num_threads=1, keep_database=True))
     assert res.registered == [p.name for p in paths] and res.dropped == []
+    check = res.report["check"]
+    assert check["passed"] and check["consistency"] > 0.97 and check["rejected"] == [] and check["connected_views"] == 12
+    assert set(res.report["timings"]) == set(res.report["cpu_timings"]) == {"prepare", "extract", "match", "map"}
     _, sim, err = align_cameras(res.cameras.to(torch.float64), gt.to(torch.float64))
     assert err["median_rotation_deg"] < 1.0 and err["median_center_pct"] < 2.0, err
     assert err["median_focal_pct"] < 3.0  # the shared SIMPLE_RADIAL focal comes out close to Blender's
@@ -408,6 +415,38 @@ def test_colmap_registers_all_views_of_a_textured_object(rendered_views, tmp_pat
     total = nsim @ sim.inverse()  # GT world → normalised world
     assert math.degrees(math.acos(np.clip((total.R @ [0.0, 1.0, 0.0])[1], -1, 1))) < 2.0
     assert total.s == pytest.approx(1.4 / gt.centers.norm(dim=-1).mean().item(), rel=0.03)
+
+    # The model check on this result: tilt one view by 5° and it no longer explains its
+    # verified matches; it is the one view rejected, and the rest pass the check again.
+    pycolmap = pytest.importorskip("pycolmap")
+    from calib.colmap import _reject_inconsistent_views, _ViewGraph
+
+    graph = _ViewGraph(out / "database.db")
+    rec = res.reconstruction
+    image = next(im for im in rec.images.values() if im.name == "03.png")
+    frame = rec.frames[image.frame_id]
+    pose = frame.rig_from_world
+    s = math.sin(math.radians(2.5))
+    frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([s, 0.0, 0.0, math.sqrt(1 - s * s)])) * pose.rotation, pose.translation)
+    score, per_view = graph.consistency(rec, 2.0)
+    assert score < check["consistency"] - 0.02 and per_view["03.png"] == min(per_view.values()) < 0.3
+    assert _reject_inconsistent_views(rec, graph, ColmapOptions()) == ["03.png"]
+    assert rec.num_reg_images() == 11 and graph.consistency(rec, 2.0)[0] > 0.97
+    cams11, names11 = cameras_from_reconstruction(rec)
+    assert "03.png" not in names11 and len(cams11) == 11
+
+
+def test_colmap_chair_that_gave_a_wrong_model_is_right(tmp_path):
+    """The 12-view chair of seed 4 once came out complete but 19° wrong (DSP + guided matching)."""
+    pytest.importorskip("pycolmap")
+    from calib.colmap import ColmapOptions, estimate_poses
+
+    folder, _, gt = render_views(tmp_path, "chair", 4)
+    res = estimate_poses(sorted(folder.glob("*.png")), None, ColmapOptions(num_threads=1))
+    assert len(res.registered) == 12 and res.report["check"]["passed"]
+    idx = torch.tensor([int(n[:2]) for n in res.registered])
+    _, _, err = align_cameras(res.cameras.to(torch.float64), gt[idx].to(torch.float64))
+    assert err["median_rotation_deg"] < 0.5 and err["max_rotation_deg"] < 2.0, err
 
 
 def test_textureless_object_raises_pose_estimation_error_via_cli(rendered_views, tmp_path, capsys):
