@@ -1,14 +1,23 @@
 """Inference benchmark: the fast path against a naive reference, measured in one run.
 
-Reference (how the official code runs): fp32, eager, NCHW, encoder and decoder called in a
-Python loop over views, then fusion. Fast path (what ``p2v reconstruct``/``eval`` use):
-views folded into the batch, ``inference_mode``, channels-last weights (2-D and 3-D), bf16
-autocast where the CPU has AVX-512-BF16/AMX (or a GPU), optionally ``torch.compile``.
-Every comparison is a ratio of two timings taken in the same process; min/median/max of
-repeated runs are reported. The accuracy guard compares the fast path's IoU@0.3 with fp32's
-on the procedural test split when ``--data`` is given.
+Reference (how the official code runs): fp32, eager, NCHW, a Python loop over views through
+the per-view part (Pix2Vox++: encoder + decoder; LSM: encoder + unprojection + per-view 3-D
+block), then fusion (and refiner / 3-D U-Net) once. Fast path (``p2v.models.inference``):
+views folded into the batch, ``inference_mode``, BatchNorm folded into the convolutions,
+channels-last, bf16 autocast with bf16-stored weights where the CPU has AVX-512-BF16/AMX
+(or a GPU), the decoder's 2³-input transposed convolution as a matrix product, and the
+concatenation-free multi-scale context-aware fusion. ``--compile`` adds ``torch.compile``
+(inductor, weight freezing) of that fast path and reports its compile time per view count.
 
-    python scripts/bench.py --out bench.json [--data data/r2n2 --model runs/f32] [--compile]
+Rows: Pix2Vox++/F 32³ (``F32``), /A 32³ (``A32``), /F 128³ (``F128``) with random weights,
+and LSM-Ctx-Fusion 32³ (``LSM32``) with random weights, at 1/2/4/8 views. All timings of a
+row are interleaved (reference, fast, compiled, reference, ...) so that a change in machine
+load hits them alike; min/median/max are reported with the load average. F32 also gets a
+thread sweep of the fast path. The accuracy guard runs the bundled (or ``--model``)
+Pix2Vox++/F 32³ weights over the test split of ``--data`` and compares the mean IoU@0.3 of
+the fast (and compiled) path with fp32.
+
+    python scripts/bench.py --data data/r2n2 --out bench.json [--compile]
 """
 
 from __future__ import annotations
@@ -16,127 +25,351 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
 import platform
 import statistics
 import time
+from collections.abc import Callable
+from typing import Any
 
 import torch
+from torch import Tensor, nn
+
+LARGE = ("A32", "F128")
 
 
-def timeit(fn, repeats: int, warmup: int = 2) -> dict:
-    for _ in range(warmup):
-        fn()
-    ts = []
+def load() -> list[float]:
+    """1/5/15-minute load averages."""
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def summary(ts: list[float]) -> dict[str, Any]:
+    """min/median/max of milliseconds."""
+    return {"min_ms": min(ts), "median_ms": statistics.median(ts), "max_ms": max(ts), "repeats": len(ts)}
+
+
+def sync() -> None:
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+
+
+CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "thread": time.thread_time}
+CLOCK = CLOCKS["wall"]
+
+
+def time_interleaved(fns: dict[str, Callable[[], Any]], repeats: int, warmup: int = 1) -> dict[str, dict[str, Any]]:
+    """Time every function ``repeats`` times, round-robin, after ``warmup`` untimed calls each."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    sync()
+    times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        ts.append((time.perf_counter() - t0) * 1000)
-    return {"min_ms": min(ts), "median_ms": statistics.median(ts), "max_ms": max(ts), "repeats": repeats}
+        for k, fn in fns.items():
+            t0 = CLOCK()
+            fn()
+            sync()
+            times[k].append((CLOCK() - t0) * 1000)
+    return {k: summary(v) for k, v in times.items()}
 
 
-def naive_forward(model, images):
-    """The official code's way: a Python loop over views through encoder and decoder."""
+# ----------------------------------------------------------------------------- reference forwards
+
+
+def naive_forward(model: nn.Module, images: Tensor) -> Tensor:
+    """Pix2Vox++ the official code's way: a Python loop over views through encoder and decoder."""
     b, v = images.shape[:2]
     coarse, context = [], []
     for i in range(v):
         c, ctx = model.encode_decode(images[:, i])
         coarse.append(c)
         context.append(ctx)
-    coarse = torch.stack(coarse, 1).flatten(0, 1)
-    context = torch.stack(context, 1).flatten(0, 1)
-    return model.fuse_and_refine(coarse, context, v).volume
+    coarse_t = torch.stack(coarse, 1).flatten(0, 1)
+    context_t = torch.stack(context, 1).flatten(0, 1)
+    return model.fuse_and_refine(coarse_t, context_t, v).volume
+
+
+def naive_lsm_forward(
+    model: nn.Module, images: Tensor, K: Tensor, R: Tensor, t: Tensor, size: Tensor, translate: Tensor, scale: Tensor
+) -> Tensor:
+    """LSM with a Python loop over views through encoder, unprojection and per-view 3-D block."""
+    from lsm_fusion.unproject import grid_centers, unproject_features
+
+    cfg = model.config
+    b, v = images.shape[:2]
+    centers = grid_centers(translate.float(), scale.float(), cfg.resolution)
+    grids = []
+    for i in range(v):
+        feats = model.encoder(images[:, i])
+        g = unproject_features(
+            feats, K[:, i], R[:, i], t[:, i], size[:, i], centers, depth_channel=cfg.depth_channel, validity_channel=cfg.validity_channel
+        )
+        grids.append(model.view_block(g))
+    fused, _ = model.fuse(torch.stack(grids, 1).flatten(0, 1), v)
+    return torch.sigmoid(model.unet3d(fused))
+
+
+class VolumeOnly(nn.Module):
+    """Wraps a model so that it returns the volume tensor (what ``torch.compile`` traces)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, *args: Tensor) -> Tensor:
+        return self.model(*args).volume
+
+
+def compile_model(model: nn.Module, mode: str | None) -> nn.Module:
+    """``torch.compile`` with inductor weight freezing (constant-folds and prepacks the weights)."""
+    import torch._inductor.config as inductor_config
+
+    inductor_config.freezing = True
+    return torch.compile(VolumeOnly(model), mode=mode, dynamic=False)
+
+
+# ----------------------------------------------------------------------------- rows
+
+
+def lsm_inputs(views: int, device: torch.device) -> tuple[Tensor, ...]:
+    """Random images and R2N2 cameras of ``views`` views around the object, one sample."""
+    import numpy as np
+
+    from calib.cameras import r2n2_cameras
+
+    meta = np.array([[360.0 * i / views, 27, 0, 0.8, 25] for i in range(views)])
+    c = r2n2_cameras(meta, 224)
+    return (
+        torch.randn(1, views, 3, 224, 224, device=device),
+        c.K[None].float().to(device),
+        c.R[None].float().to(device),
+        c.t[None].float().to(device),
+        c.size[None].float().to(device),
+        torch.full((1, 3), -0.5, device=device),
+        torch.ones(1, device=device),
+    )
+
+
+def agreement(a: Tensor, b: Tensor, threshold: float = 0.3) -> dict[str, float]:
+    """Max |a - b| and the IoU of the two occupancy masks at ``threshold``."""
+    a, b = a.float(), b.float()
+    ma, mb = a >= threshold, b >= threshold
+    inter, union = (ma & mb).sum(), (ma | mb).sum()
+    return {"max_abs_diff": float((a - b).abs().max()), "iou@0.3_agreement": float(inter / union.clamp(min=1)) if union else 1.0}
+
+
+def bench_row(
+    name: str, views: list[int], repeats: int, use_bf16: bool, device: torch.device, do_compile: bool, compile_mode: str | None
+) -> dict[str, Any]:
+    """Reference vs fast (vs compiled) of one configuration at every view count."""
+    from lsm_fusion import LSMConfig, LSMFusionNet
+    from p2v.models import build_model
+    from p2v.models.inference import prepare_for_inference
+
+    entry: dict[str, Any] = {"load_before": load()}
+    lsm = name.startswith("LSM")
+    if lsm:
+        cfg = LSMConfig(encoder="resnet", fusion="mctx", grid_channels=16, unet3d_channels=(16, 32, 64))
+        model = LSMFusionNet(cfg).eval().to(device)
+        entry["model"] = "LSM-Ctx-Fusion " + json.dumps(cfg.to_dict())
+    else:
+        model = build_model(name[0], int(name[1:])).eval().to(device)
+        entry["model"] = f"Pix2Vox++/{name[0]} {name[1:]}^3"
+    entry["parameters"] = sum(p.numel() for p in model.parameters())
+    t0 = time.perf_counter()
+    fast = prepare_for_inference(copy.deepcopy(model), bf16=use_bf16)
+    entry["prepare_seconds"] = time.perf_counter() - t0
+    compiled = compile_model(fast, compile_mode) if do_compile else None
+    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)  # noqa: E731
+    for v in views:
+        inputs = lsm_inputs(v, device) if lsm else (torch.randn(1, v, 3, 224, 224, device=device),)
+
+        def ref() -> Tensor:
+            with torch.no_grad():
+                return naive_lsm_forward(model, *inputs) if lsm else naive_forward(model, *inputs)
+
+        def fst(m: nn.Module = fast) -> Tensor:
+            with torch.inference_mode(), autocast():
+                out = m(*inputs)
+                return out if isinstance(out, Tensor) else out.volume
+
+        e: dict[str, Any] = {}
+        fns: dict[str, Callable[[], Any]] = {"reference": ref, "fast": fst}
+        if compiled is not None:
+            t0 = time.perf_counter()
+            fst(compiled)
+            e["compile_seconds"] = time.perf_counter() - t0
+            fns["compiled"] = lambda: fst(compiled)
+        e.update(time_interleaved(fns, repeats))
+        e["speedup_median"] = e["reference"]["median_ms"] / e["fast"]["median_ms"]
+        e["speedup_min"] = e["reference"]["min_ms"] / e["fast"]["min_ms"]
+        if compiled is not None:
+            e["speedup_compiled_median"] = e["reference"]["median_ms"] / e["compiled"]["median_ms"]
+        a = ref()
+        e["fast_vs_fp32"] = agreement(a, fst())
+        if compiled is not None:
+            e["compiled_vs_fp32"] = agreement(a, fst(compiled))
+        e["load"] = load()
+        entry[str(v)] = e
+        line = f"{name} {v} views: ref {e['reference']['median_ms']:.1f} ms  fast {e['fast']['median_ms']:.1f} ms"
+        line += f"  x{e['speedup_median']:.2f}"
+        if compiled is not None:
+            line += f"  compiled {e['compiled']['median_ms']:.1f} ms x{e['speedup_compiled_median']:.2f}"
+            line += f" (compile {e['compile_seconds']:.1f} s)"
+        print(line + f"  load {e['load'][0]}", flush=True)
+    return entry
+
+
+def thread_sweep(views: list[int], repeats: int, use_bf16: bool, device: torch.device) -> dict[str, Any]:
+    """Fast path of F32 at each thread count from 1 to the default, interleaved per view count."""
+    from p2v.models import build_model
+    from p2v.models.inference import prepare_for_inference
+
+    fast = prepare_for_inference(build_model("F", 32).eval().to(device), bf16=use_bf16)
+    default = torch.get_num_threads()
+    out: dict[str, Any] = {}
+    for v in views:
+        x = torch.randn(1, v, 3, 224, 224, device=device)
+        fns = {}
+        for n in range(1, default + 1):
+
+            def run(n: int = n) -> None:
+                torch.set_num_threads(n)
+                with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
+                    fast(x)
+
+            fns[f"threads_{n}"] = run
+        out[str(v)] = time_interleaved(fns, repeats)
+        torch.set_num_threads(default)
+        print(f"F32 fast {v} views: " + "  ".join(f"{k} {r['median_ms']:.1f} ms" for k, r in out[str(v)].items()), flush=True)
+    torch.set_num_threads(default)
+    out["load"] = load()
+    return out
+
+
+# ----------------------------------------------------------------------------- accuracy guard
+
+
+def accuracy_guard(
+    data: str,
+    model_stem: str | None,
+    views: list[int],
+    use_bf16: bool,
+    device: torch.device,
+    do_compile: bool,
+    compile_mode: str | None,
+    limit: int | None,
+) -> dict[str, Any]:
+    """Mean IoU@0.3 on the test split: fp32 (eager, NCHW) vs the fast path (and compiled)."""
+    from tqdm import tqdm
+
+    from p2v.checkpoint import load_checkpoint, resolve_model
+    from p2v.data.augment import Preprocess
+    from p2v.data.r2n2 import R2N2Dataset
+    from p2v.metrics import iou
+    from p2v.models.inference import prepare_for_inference
+
+    stem = resolve_model(model_stem, "uncalibrated")
+    model, meta = load_checkpoint(stem, map_location=device)
+    fast = prepare_for_inference(copy.deepcopy(model), bf16=use_bf16)
+    compiled = compile_model(fast, compile_mode) if do_compile else None
+    res = model.config.resolution
+    out: dict[str, Any] = {"model": str(stem), "model_config": meta.get("model_config"), "split": "test", "threshold": 0.3}
+    for v in views:
+        ds = R2N2Dataset(data, split="test", n_views=v, resolution=res, preprocess=Preprocess(train=False), random_views=False)
+        n = len(ds) if limit is None else min(limit, len(ds))
+        scores: dict[str, list[float]] = {"fp32": [], "fast": []}
+        if compiled is not None:
+            scores["compiled"] = []
+        for i in tqdm(range(n), desc=f"accuracy guard, {v} views", leave=False):
+            s = ds[i]
+            x, gt = s["images"][None].to(device), s["voxels"][None].to(device)
+            with torch.inference_mode():
+                scores["fp32"].append(float(iou(model(x).volume.float(), gt, thresholds=(0.3,))[0, 0]))
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
+                    scores["fast"].append(float(iou(fast(x).volume.float(), gt, thresholds=(0.3,))[0, 0]))
+                    if compiled is not None:
+                        scores["compiled"].append(float(iou(compiled(x).float(), gt, thresholds=(0.3,))[0, 0]))
+        e: dict[str, Any] = {"samples": n}
+        for k, sc in scores.items():
+            e[f"iou_{k}"] = statistics.fmean(sc)
+        for k in scores:
+            if k != "fp32":
+                e[f"iou_diff_{k}"] = e[f"iou_{k}"] - e["iou_fp32"]
+                e[f"iou_max_sample_diff_{k}"] = max(abs(a - b) for a, b in zip(scores[k], scores["fp32"], strict=True))
+        e["within_0.002"] = all(abs(e[f"iou_diff_{k}"]) <= 0.002 for k in scores if k != "fp32")
+        out[str(v)] = e
+        ious = "  ".join(f"{k} {e[f'iou_{k}']:.4f}" for k in scores)
+        print(f"accuracy guard {v} views ({n} samples): {ious}  within 0.002: {e['within_0.002']}", flush=True)
+    return out
+
+
+# ----------------------------------------------------------------------------- main
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="bench.json")
+    ap.add_argument("--out", default="bench.json", help="JSON file to write")
     ap.add_argument("--views", type=int, nargs="+", default=[1, 2, 4, 8])
-    ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--configs", nargs="+", default=["F32", "A32", "F128", "LSM32"], help="F32 A32 F128 LSM32")
-    ap.add_argument("--compile", action="store_true", help="also time torch.compile (compile time reported)")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores)")
+    ap.add_argument("--repeats", type=int, default=10, help="timed runs per view count (F32, LSM32)")
+    ap.add_argument("--repeats-large", type=int, default=3, help="timed runs per view count for A32 and F128")
+    ap.add_argument("--configs", nargs="+", default=["F32", "A32", "F128", "LSM32"], choices=["F32", "A32", "F128", "LSM32"])
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile of the fast path (compile time reported)")
+    ap.add_argument("--compile-configs", nargs="+", default=["F32"], help="rows to compile with --compile (default F32)")
+    ap.add_argument("--compile-mode", default=None, help="torch.compile mode, e.g. max-autotune-no-cudagraphs")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default, one per core)")
+    ap.add_argument("--no-thread-sweep", action="store_true", help="skip the F32 thread sweep")
+    ap.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="wall",
+        help="wall: elapsed time (the number that matters, needs an idle machine); thread: CPU time of the"
+        " calling thread, with --threads 1 a load-insensitive measure for a busy machine",
+    )
+    ap.add_argument("--data", default=None, help="R2N2-layout data root for the accuracy guard (test split)")
+    ap.add_argument("--model", default=None, help="Pix2Vox++ checkpoint for the guard (default: the bundled F 32³ weights)")
+    ap.add_argument("--guard-views", type=int, nargs="+", default=[1, 8])
+    ap.add_argument("--guard-limit", type=int, default=None, help="first N test samples only")
     args = ap.parse_args()
 
-    from lsm_fusion import LSMConfig, LSMFusionNet
-    from p2v.models import build_model
-    from p2v.train import bf16_supported, to_channels_last
+    from p2v.train import bf16_supported
 
+    global CLOCK
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.clock == "thread" and torch.get_num_threads() != 1:
+        ap.error("--clock thread measures one thread's CPU time: use it with --threads 1")
+    CLOCK = CLOCKS[args.clock]
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     use_bf16 = bf16_supported(dev)
-    results = {
+    results: dict[str, Any] = {
         "device": torch.cuda.get_device_name() if dev.type == "cuda" else platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
+        "clock": args.clock,
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "bf16": use_bf16,
+        "load_start": load(),
+        "fast_path": "p2v.models.inference.prepare_for_inference: BN folded, channels-last, bf16 weights + autocast,"
+        " GEMM 2^3 deconv, concat-free mctx",
+        "reference": "fp32 eager NCHW, Python loop over views (torch.no_grad)",
         "configs": {},
     }
     torch.manual_seed(0)
     for name in args.configs:
-        entry = {}
-        if name.startswith("LSM"):
-            from calib.cameras import r2n2_cameras
-            import numpy as np
-
-            model = LSMFusionNet(LSMConfig(encoder="resnet", fusion="mctx", grid_channels=16, unet3d_channels=(16, 32, 64))).eval().to(dev)
-            fast = to_channels_last(copy.deepcopy(model))
-            for v in args.views:
-                meta = np.array([[360.0 * i / v, 27, 0, 0.8, 25] for i in range(v)])
-                c = r2n2_cameras(meta, 224)
-                inputs = (torch.randn(1, v, 3, 224, 224, device=dev), c.K[None].to(dev), c.R[None].to(dev), c.t[None].to(dev), c.size[None].to(dev), torch.full((1, 3), -0.5, device=dev), torch.ones(1, device=dev))
-
-                def ref():
-                    with torch.no_grad():
-                        model(*inputs)
-
-                def fst():
-                    with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
-                        fast(*inputs)
-
-                r, f = timeit(ref, args.repeats), timeit(fst, args.repeats)
-                entry[str(v)] = {"reference": r, "fast": f, "speedup_median": r["median_ms"] / f["median_ms"]}
-                print(name, v, f"ref {r['median_ms']:.1f} ms  fast {f['median_ms']:.1f} ms", flush=True)
-        else:
-            variant, res = name[0], int(name[1:])
-            model = build_model(variant, res).eval().to(dev)
-            fast = to_channels_last(copy.deepcopy(model))
-            compiled = None
-            if args.compile:
-                t0 = time.perf_counter()
-                compiled = torch.compile(fast)
-                with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
-                    compiled(torch.randn(1, 1, 3, 224, 224, device=dev))
-                entry["compile_seconds"] = time.perf_counter() - t0
-            for v in args.views:
-                x = torch.randn(1, v, 3, 224, 224, device=dev)
-
-                def ref():
-                    with torch.no_grad():
-                        naive_forward(model, x)
-
-                def fst(m=fast):
-                    with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
-                        m(x)
-
-                r, f = timeit(ref, args.repeats), timeit(fst, args.repeats)
-                e = {"reference": r, "fast": f, "speedup_median": r["median_ms"] / f["median_ms"]}
-                if compiled is not None:
-                    c = timeit(lambda: fst(compiled), args.repeats)
-                    e["compiled"] = c
-                    e["speedup_compiled_median"] = r["median_ms"] / c["median_ms"]
-                entry[str(v)] = e
-                with torch.inference_mode():
-                    a = naive_forward(model, x)
-                    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
-                        b = fast(x).volume.float()
-                e["max_abs_diff_fast_vs_fp32"] = float((a - b).abs().max())
-                e["iou@0.3_agreement"] = float(((a >= 0.3) & (b >= 0.3)).sum() / ((a >= 0.3) | (b >= 0.3)).sum().clamp(min=1))
-                print(name, v, f"ref {r['median_ms']:.1f} ms  fast {f['median_ms']:.1f} ms  x{e['speedup_median']:.2f}", flush=True)
-        results["configs"][name] = entry
+        repeats = args.repeats_large if name in LARGE else args.repeats
+        do_compile = args.compile and name in args.compile_configs
+        results["configs"][name] = bench_row(name, args.views, repeats, use_bf16, dev, do_compile, args.compile_mode)
+        with open(args.out, "w") as fh:
+            json.dump(results, fh, indent=2)
+    if "F32" in args.configs and not args.no_thread_sweep and torch.get_num_threads() > 1:
+        results["thread_sweep_F32_fast"] = thread_sweep([1, 8], args.repeats, use_bf16, dev)
+    if args.data:
+        results["accuracy_guard"] = accuracy_guard(
+            args.data, args.model, args.guard_views, use_bf16, dev, args.compile, args.compile_mode, args.guard_limit
+        )
+    results["load_end"] = load()
     with open(args.out, "w") as fh:
         json.dump(results, fh, indent=2)
     print(f"wrote {args.out}")

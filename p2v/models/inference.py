@@ -1,0 +1,318 @@
+"""Inference-only fast path: BatchNorm folding, channels-last and pre-cast bf16 weights.
+
+Nothing here changes what a trained network computes beyond rounding; it changes how:
+
+* :func:`fold_batchnorm` merges every eval-mode BatchNorm that directly follows a
+  convolution (2-D, 3-D, transposed) into that convolution's weight and bias, and replaces
+  the BatchNorm by :class:`torch.nn.Identity`. One memory pass per BatchNorm fewer.
+* :func:`cast_weights` stores the weights and biases of convolutions and linear layers in
+  bf16 once, so bf16 autocast stops re-casting them on every call (autocast only caches
+  casts of parameters that require grad, i.e. never under ``inference_mode``). It is only
+  meant for use *inside* ``torch.autocast(dtype=torch.bfloat16)``: autocast casts their
+  inputs, and operations autocast keeps in float32 (sigmoid, softmax, the loss) still get
+  float32 inputs.
+* :class:`GemmConvTranspose3d` replaces a transposed 3-D convolution whose input grid is
+  tiny (the decoder's first layer: 392 channels at 2³ to 128 at 4³) by one matrix product
+  and eight shifted additions. In eager mode oneDNN re-lays out the 3.2 M weights on every
+  call, which costs far more than the convolution itself; a plain matrix product reads the
+  weights as they are stored. Larger inputs go through ``conv_transpose3d`` unchanged.
+* :class:`FastMultiScaleContextFusion` computes the multi-scale context-aware fusion's
+  scores without concatenating the four 9-channel feature grids: the score layer is linear
+  in them, so each one's share is computed as one extra output channel of the convolution
+  that reads it anyway (9 -> 10 channels costs the same as 9 -> 9 in oneDNN), and the shares
+  are summed in float32. The 36-channel concatenation and the 36 -> 1 convolution go.
+* :func:`prepare_for_inference` does all of it plus channels-last, in place.
+
+The model must be in eval mode (BatchNorm's running statistics are what gets folded); the
+result is for inference only (folded layers cannot be trained or loaded back into the
+unfolded layout). Fold a copy when the original must stay usable.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+from p2v.models.fusion import MultiScaleContextFusion, _check, _ScoredFusion
+
+_CONVS = (nn.Conv1d, nn.Conv2d, nn.Conv3d)
+_TRANSPOSED = (nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)
+_NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)
+# torchvision's ResNet blocks call these pairs by name.
+_NAMED_PAIRS = (("conv1", "bn1"), ("conv2", "bn2"), ("conv3", "bn3"))
+
+
+def _foldable(conv: nn.Module, bn: nn.Module) -> bool:
+    if not isinstance(conv, _CONVS + _TRANSPOSED) or not isinstance(bn, _NORMS):
+        return False
+    if bn.running_mean is None or bn.running_var is None or bn.num_features != conv.out_channels:
+        return False
+    return not (isinstance(conv, _TRANSPOSED) and conv.groups != 1)
+
+
+def _fold(conv: nn.Module, bn: nn.Module) -> nn.Module:
+    return fuse_conv_bn_eval(conv, bn, transpose=isinstance(conv, _TRANSPOSED))
+
+
+def fold_batchnorm(model: nn.Module) -> int:
+    """Fold every BatchNorm that directly follows a convolution into it, in place.
+
+    Covers the two ways the project's networks chain them: consecutive children of an
+    :class:`torch.nn.Sequential`, and torchvision's ``convN``/``bnN`` attribute pairs of the
+    ResNet blocks. Raises ``RuntimeError`` if the model is in training mode. Returns the
+    number of BatchNorms folded.
+    """
+    if model.training:
+        raise RuntimeError("fold_batchnorm needs a model in eval mode (it folds the running statistics)")
+    folded = 0
+    for module in list(model.modules()):
+        if isinstance(module, nn.Sequential):
+            names = list(module._modules)
+            for a, b in zip(names, names[1:]):
+                conv, bn = module._modules[a], module._modules[b]
+                if conv is not None and bn is not None and _foldable(conv, bn):
+                    module._modules[a] = _fold(conv, bn)
+                    module._modules[b] = nn.Identity()
+                    folded += 1
+        for conv_name, bn_name in _NAMED_PAIRS:
+            conv, bn = getattr(module, conv_name, None), getattr(module, bn_name, None)
+            if isinstance(conv, nn.Module) and isinstance(bn, nn.Module) and _foldable(conv, bn):
+                setattr(module, conv_name, _fold(conv, bn))
+                setattr(module, bn_name, nn.Identity())
+                folded += 1
+    return folded
+
+
+class GemmConvTranspose3d(nn.Module):
+    """A :class:`torch.nn.ConvTranspose3d` (groups 1, dilation 1) computed as a matrix product.
+
+    ``y = col2im(x^T W)``: every input voxel's channel vector times the weight matrix
+    (C_in, C_out·k³) gives that voxel's k³ output block, and the blocks are added at their
+    strided offsets. Used when the input has at most ``max_voxels`` voxels per channel (the
+    addition loop runs over them); otherwise it calls ``conv_transpose3d``. The sum runs in
+    float32 whatever the product's dtype, like the convolution's accumulator.
+    """
+
+    def __init__(self, conv: nn.ConvTranspose3d, max_voxels: int = 8):
+        super().__init__()
+        if conv.groups != 1 or tuple(conv.dilation) != (1, 1, 1) or any(conv.output_padding):
+            raise ValueError("GemmConvTranspose3d needs groups=1, dilation=1, output_padding=0")
+        self.in_channels, self.out_channels = conv.in_channels, conv.out_channels
+        self.kernel_size = tuple(conv.kernel_size)
+        self.stride = tuple(conv.stride)
+        self.padding = tuple(conv.padding)
+        self.max_voxels = max_voxels
+        w = conv.weight.detach()
+        # (C_in, kd·kh·kw·C_out), row-major, C_out fastest: the product's rows come out as
+        # channels-last blocks, which is the layout the next layers use.
+        self.register_buffer("weight_matrix", w.permute(0, 2, 3, 4, 1).contiguous().reshape(w.shape[0], -1))
+        self.register_buffer("bias", None if conv.bias is None else conv.bias.detach().clone())
+
+    @property
+    def weight(self) -> Tensor:
+        """The convolution's weight (C_in, C_out, kd, kh, kw), a view of ``weight_matrix``."""
+        return self.weight_matrix.view(self.in_channels, *self.kernel_size, self.out_channels).permute(0, 4, 1, 2, 3)
+
+    def forward(self, x: Tensor) -> Tensor:
+        n, c, d, h, w = x.shape
+        if d * h * w > self.max_voxels:
+            return F.conv_transpose3d(x, self.weight, self.bias, self.stride, self.padding)
+        (kd, kh, kw), (sd, sh, sw), (pd, ph, pw) = self.kernel_size, self.stride, self.padding
+        co = self.out_channels
+        rows = x.permute(0, 2, 3, 4, 1).reshape(n * d * h * w, c)
+        cols = torch.matmul(rows, self.weight_matrix.to(rows.dtype)).float()
+        cols = cols.view(n, d, h, w, kd, kh, kw, co).permute(0, 1, 2, 3, 7, 4, 5, 6)  # (n, d, h, w, co, kd, kh, kw)
+        # col2im: each input voxel's block, zero-padded to its place in the full output
+        # (a sum of pads rather than in-place slice additions, so that torch.compile fuses it).
+        full = None
+        for i in range(d):
+            for j in range(h):
+                for k in range(w):
+                    pad = (k * sw, (w - 1 - k) * sw, j * sh, (h - 1 - j) * sh, i * sd, (d - 1 - i) * sd)
+                    block = F.pad(cols[:, i, j, k], pad)
+                    full = block if full is None else full + block
+        out = full[:, :, pd : full.shape[2] - pd, ph : full.shape[3] - ph, pw : full.shape[4] - pw]
+        if self.bias is not None:
+            out = out + self.bias.float().view(1, -1, 1, 1, 1)
+        return out.to(rows.dtype).contiguous(memory_format=torch.channels_last_3d)
+
+
+class FastMultiScaleContextFusion(_ScoredFusion):
+    """Inference form of a BatchNorm-folded :class:`~p2v.models.fusion.MultiScaleContextFusion`.
+
+    Same scores up to rounding. The score layer ``s = W · cat(f1, f2, f3, f4) + b`` is split
+    into its shares ``W_k · f_k``. With ``h`` hidden channels, the convolution that reads
+    ``f_k`` (k = 1, 2, 3) gets one more output channel, the share ``W_k · f_k``, next to the
+    ``h`` channels of ``f_(k+1)``; a last ``h -> 1`` convolution gives ``W_4 · f4``. The share
+    channel rides along into the next convolution with zero weights (so from the second
+    hidden layer on the inputs have ``h + 1`` channels, which oneDNN also runs faster than
+    ``h = 9``). Shares are summed in float32. With one view the scoring network is skipped.
+    """
+
+    def __init__(self, fusion: MultiScaleContextFusion):
+        super().__init__(fusion.clamp)
+        layers = list(fusion.layers)
+        if len(layers) < 2:
+            raise ValueError("FastMultiScaleContextFusion needs at least two hidden layers")
+        convs = [seq[0] for seq in layers]
+        score_conv = fusion.score_layer[0]
+        for seq in [*layers, fusion.score_layer]:
+            if not isinstance(seq[1], nn.Identity):
+                raise ValueError("FastMultiScaleContextFusion needs BatchNorm folded first (fold_batchnorm)")
+        self.negative_slope = float(layers[0][2].negative_slope)
+        self.score_slope = float(fusion.score_layer[2].negative_slope)
+        h = convs[0].out_channels
+        self.hidden = h
+        ws = score_conv.weight.detach().float()  # (1, 4h, 3, 3, 3)
+        shares = [ws[:, i * h : (i + 1) * h] for i in range(len(convs))]
+        self.first = _conv3d_from(convs[0].weight.detach().float(), _bias(convs[0]), convs[0])
+        merged = []
+        for i in range(1, len(convs)):
+            w = torch.cat([convs[i].weight.detach().float(), shares[i - 1]], dim=0)  # (h + 1, h, 3, 3, 3)
+            b = torch.cat([_bias(convs[i]), torch.zeros(1)])
+            if i >= 2:
+                w = F.pad(w, (0, 0, 0, 0, 0, 0, 0, 1))  # input channel h: the share, zero weights
+            merged.append(_conv3d_from(w, b, convs[i]))
+        self.merged = nn.ModuleList(merged)
+        w_last = F.pad(shares[-1], (0, 0, 0, 0, 0, 0, 0, 1))
+        self.last = _conv3d_from(w_last, _bias(score_conv), score_conv)
+
+    def forward(self, context: Tensor, values: Tensor, views: int) -> tuple[Tensor, Tensor]:
+        """As the original; with one view the softmax over views is exactly 1, so the scoring
+        network is skipped (bit-identical result)."""
+        if views != 1:
+            return super().forward(context, values, views)
+        _check(context, values)
+        fused = values.clamp(0.0, 1.0) if self.clamp else values
+        return fused, values.new_ones(values.shape[0], 1, 1, *values.shape[2:])
+
+    def score(self, context: Tensor) -> Tensor:
+        h, slope = self.hidden, self.negative_slope
+        x = F.leaky_relu(self.first(context), slope)
+        total = None
+        for conv in self.merged:
+            if slope > 0:
+                # Leaky ReLU is invertible: read the share back from the activated output, so
+                # that convolution and activation stay one fused operation under torch.compile.
+                x = F.leaky_relu(conv(x), slope)
+                z = x[:, h : h + 1].float()
+                share = torch.where(z >= 0, z, z / slope)
+            else:
+                y = conv(x)
+                share = y[:, h : h + 1].to(torch.float32, copy=True)
+                x = F.leaky_relu(y, slope)
+            total = share if total is None else total + share
+        total = total + self.last(x).float()
+        return F.leaky_relu(total, self.score_slope)
+
+
+def _bias(conv: nn.Module) -> Tensor:
+    return conv.bias.detach().float() if conv.bias is not None else torch.zeros(conv.out_channels)
+
+
+def _conv3d_from(weight: Tensor, bias: Tensor, like: nn.Conv3d) -> nn.Conv3d:
+    """A Conv3d with ``like``'s kernel geometry and the given float32 weight and bias."""
+    conv = nn.Conv3d(weight.shape[1], weight.shape[0], like.kernel_size, like.stride, like.padding, like.dilation, bias=True)
+    conv.weight.data = weight.clone().to(like.weight.dtype)
+    conv.bias.data = bias.clone().to(like.weight.dtype)
+    conv.requires_grad_(False)
+    return conv
+
+
+def use_fast_fusion(model: nn.Module) -> int:
+    """Replace every (BatchNorm-folded) MultiScaleContextFusion by a :class:`FastMultiScaleContextFusion`; in place."""
+    n = 0
+    for module in list(model.modules()):
+        for name, child in list(module.named_children()):
+            if type(child) is MultiScaleContextFusion:
+                setattr(module, name, FastMultiScaleContextFusion(child))
+                n += 1
+    return n
+
+
+def use_gemm_conv_transpose(model: nn.Module, min_weights: int = 1 << 20) -> int:
+    """Replace each ConvTranspose3d with at least ``min_weights`` weights by a :class:`GemmConvTranspose3d`.
+
+    In place; returns how many were replaced. Only big-weight layers are worth it (the
+    re-layout cost grows with the weights); the module falls back to the convolution for
+    inputs larger than 2³.
+    """
+    n = 0
+    for module in list(model.modules()):
+        for name, child in list(module.named_children()):
+            plain = isinstance(child, nn.ConvTranspose3d) and child.groups == 1 and tuple(child.dilation) == (1, 1, 1)
+            if plain and not any(child.output_padding) and child.weight.numel() >= min_weights:
+                setattr(module, name, GemmConvTranspose3d(child))
+                n += 1
+    return n
+
+
+def cast_weights(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> int:
+    """Store convolution and linear weights (and biases) in ``dtype``, in place; returns how many layers.
+
+    Only for use under ``torch.autocast(dtype=dtype)`` (see the module docstring).
+    """
+    n = 0
+    for m in model.modules():
+        if isinstance(m, _CONVS + _TRANSPOSED + (nn.Linear,)):
+            for p in (m.weight, m.bias):
+                if p is not None:
+                    p.data = p.data.to(dtype)
+            n += 1
+    return n
+
+
+def to_channels_last(model: nn.Module) -> nn.Module:
+    """Channels-last weights for every 2-D and 3-D convolution (in place); activations follow."""
+    for m in model.modules():
+        w = getattr(m, "weight", None)
+        if isinstance(m, (nn.Conv3d, nn.ConvTranspose3d)) and w is not None:
+            w.data = w.data.contiguous(memory_format=torch.channels_last_3d)
+        elif isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) and w is not None:
+            w.data = w.data.contiguous(memory_format=torch.channels_last)
+    return model
+
+
+def prepare_for_inference(
+    model: nn.Module,
+    bf16: bool = False,
+    fold: bool = True,
+    channels_last: bool = True,
+    gemm_deconv: bool = True,
+    fast_fusion: bool = True,
+) -> nn.Module:
+    """Eval mode, BatchNorm folded, channels-last, bf16 weights when ``bf16``, big transposed
+    convolutions as matrix products (``gemm_deconv``), the concatenation-free multi-scale
+    context-aware fusion (``fast_fusion``, needs ``fold``); in place.
+
+    Run the result under ``torch.inference_mode()`` and, when ``bf16``, under
+    ``torch.autocast(device_type, dtype=torch.bfloat16)``.
+    """
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    if fold:
+        fold_batchnorm(model)
+        if fast_fusion:
+            use_fast_fusion(model)
+    if bf16:
+        cast_weights(model, torch.bfloat16)
+    if channels_last:
+        to_channels_last(model)
+    if gemm_deconv:
+        use_gemm_conv_transpose(model)
+    return model
+
+
+__all__ = [
+    "FastMultiScaleContextFusion",
+    "GemmConvTranspose3d",
+    "cast_weights",
+    "fold_batchnorm",
+    "prepare_for_inference",
+    "to_channels_last",
+    "use_fast_fusion",
+    "use_gemm_conv_transpose",
+]
