@@ -51,6 +51,7 @@ import torch
 from torch import nn
 
 from p2v.errors import P2VError
+from p2v.models.inference import to_channels_last  # re-exported: reconstruct, evaluate and compare import it from here
 
 
 @dataclass
@@ -128,22 +129,6 @@ def autocast(device: torch.device, enabled: bool):
     if not enabled:
         return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
-
-
-def to_channels_last(model: nn.Module) -> nn.Module:
-    """Channels-last weights for every 2-D and 3-D convolution (in place).
-
-    On this project's CPUs oneDNN runs the small-channel 3-D (transposed) convolutions of the
-    decoder, fusion and refiner 2–3× faster in channels-last-3d than in NCDHW, backward
-    included; activations follow the weights' layout. State dicts stay loadable either way.
-    """
-    for m in model.modules():
-        w = getattr(m, "weight", None)
-        if isinstance(m, (nn.Conv3d, nn.ConvTranspose3d)) and w is not None:
-            w.data = w.data.contiguous(memory_format=torch.channels_last_3d)
-        elif isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) and w is not None:
-            w.data = w.data.contiguous(memory_format=torch.channels_last)
-    return model
 
 
 def seed_everything(seed: int) -> None:

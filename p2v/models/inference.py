@@ -265,7 +265,13 @@ def cast_weights(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> int:
 
 
 def to_channels_last(model: nn.Module) -> nn.Module:
-    """Channels-last weights for every 2-D and 3-D convolution (in place); activations follow."""
+    """Channels-last weights for every 2-D and 3-D convolution (in place).
+
+    On this project's CPUs oneDNN runs the small-channel 3-D (transposed) convolutions of the
+    decoder, fusion and refiner 2–3× faster in channels-last-3d than in NCDHW, backward
+    included; activations follow the weights' layout. State dicts stay loadable either way.
+    Training uses it too (``p2v.train`` re-exports it).
+    """
     for m in model.modules():
         w = getattr(m, "weight", None)
         if isinstance(m, (nn.Conv3d, nn.ConvTranspose3d)) and w is not None:
