@@ -88,8 +88,12 @@ class ColmapOptions:
             fraction of verified matches between registered views within
             ``check_max_error_px`` of the model's epipolar geometry, and the mean number of
             3D points per view, that a model needs to pass.
-        min_view_consistency: views whose own verified matches agree less than this are
-            de-registered (reported in ``report["check"]["rejected"]``).
+        min_pair_consistency, check_pair_min_inliers: a pair with at least that many
+            verified matches of which the model explains less than this fraction is
+            "broken": a model with one does not pass.
+        min_view_consistency: views whose own verified matches agree less than this (or,
+            first, the worst views of broken pairs) are de-registered (reported in
+            ``report["check"]["rejected"]``).
         num_threads: −1 for all cores. seed: COLMAP's random seed (for repeatable runs).
         keep_database: also write COLMAP's ``database.db`` into the output folder.
         verbose: let COLMAP log to stderr.
@@ -124,6 +128,8 @@ class ColmapOptions:
     min_consistency: float = 0.96
     min_view_consistency: float = 0.7
     min_points_per_view: float = 40.0
+    min_pair_consistency: float = 0.5
+    check_pair_min_inliers: int = 30
     check_max_error_px: float = 2.0
     num_threads: int = -1
     seed: int = 0
@@ -381,6 +387,16 @@ class _ViewGraph:
             out[(a, b)] = (len(xa), int((np.sqrt(num / np.maximum(den, 1e-300)) * focal < max_error_px).sum()))
         return out
 
+    def broken_pairs(self, rec, options: "ColmapOptions") -> list[tuple[str, str, int, int]]:
+        """Well-supported pairs (≥ ``check_pair_min_inliers`` matches) the model mostly fails to explain.
+
+        In a right model every such pair is explained at ≥ 0.83 (52 models measured); a
+        group of views placed wrongly together, consistent among themselves, shows up as
+        pairs explained at 0.0–0.41 where it meets the rest.
+        """
+        return [(a, b, n, ok) for (a, b), (n, ok) in self.pair_consistency(rec, options.check_max_error_px).items()
+                if n >= options.check_pair_min_inliers and ok < options.min_pair_consistency * n]
+
     def consistency(self, rec, max_error_px: float) -> tuple[float, dict[str, float]]:
         """How well ``rec`` explains the verified matches between its registered views.
 
@@ -472,8 +488,9 @@ def _map(db_path: Path, work: Path, options: ColmapOptions, known: bool, n_image
         score, _ = graph.consistency(rec, options.check_max_error_px) if n >= 2 else (0.0, {})
         err = float(rec.compute_mean_reprojection_error()) if n else float("inf")
         per_view = float(rec.compute_mean_observations_per_reg_image()) if n else 0.0
-        ok = score >= options.min_consistency and per_view >= options.min_points_per_view
-        trial.update(registered=n, plausible_focal=plausible, consistency=score, points_per_view=per_view, consistent=ok, mean_reprojection_error=err)
+        broken = len(graph.broken_pairs(rec, options)) if n >= 2 else 0
+        ok = score >= options.min_consistency and per_view >= options.min_points_per_view and broken == 0
+        trial.update(registered=n, plausible_focal=plausible, consistency=score, points_per_view=per_view, broken_pairs=broken, consistent=ok, mean_reprojection_error=err)
         return (plausible, ok, n, score)
 
     def good(key) -> bool:
@@ -520,8 +537,9 @@ def _map(db_path: Path, work: Path, options: ColmapOptions, known: bool, n_image
         check["rejected"] = _reject_inconsistent_views(best, graph, options)
         score, per_view = graph.consistency(best, options.check_max_error_px)
         per_image = float(best.compute_mean_observations_per_reg_image())
-        check.update(consistency=score, points_per_view=per_image,
-                     passed=bool(score >= options.min_consistency and per_image >= options.min_points_per_view and _plausible_focal(best, size)),
+        broken = graph.broken_pairs(best, options)
+        check.update(consistency=score, points_per_view=per_image, broken_pairs=[[a, b, n, ok] for a, b, n, ok in broken],
+                     passed=bool(score >= options.min_consistency and per_image >= options.min_points_per_view and not broken and _plausible_focal(best, size)),
                      view_consistency={n: round(c, 4) for n, c in sorted(per_view.items())})
     return best, trials, check
 
@@ -532,23 +550,28 @@ def _reject_inconsistent_views(rec, graph: _ViewGraph, options: ColmapOptions) -
     A view placed wrongly (typically one registered on a handful of 2D–3D matches) leaves
     its own verified matches unexplained (consistency below ``min_view_consistency``:
     measured 0.10 for a view tilted by 5°, 0.52 for one registered by the relaxed pass
-    122° off, ≥ 0.8 for right ones) while the rest of the model is fine: it is dropped
+    122° off, ≥ 0.9 for right ones) while the rest of the model is fine: it is dropped
     rather than handed out with a wrong pose. Errors that move points along their epipolar
     lines are seen less (a view panned by 5° between views at the same height: 0.62).
-    Views are dropped worst first, one at a time, never below two. Returns their names.
+    While the model has broken pairs (:meth:`_ViewGraph.broken_pairs`), the least
+    consistent view of those pairs goes first. Views are dropped one at a time (a wrong
+    view also drags down the views it shares matches with, which recover once it is
+    gone), never below two. Returns their names.
     """
     rejected: list[str] = []
     while True:
-        # Worst first, one at a time: a wrong view also drags down the views it shares
-        # matches with, which recover once it is gone.
         _, per_view = graph.consistency(rec, options.check_max_error_px)
-        worst = min(per_view, key=per_view.get, default=None)
-        if worst is None or per_view[worst] >= options.min_view_consistency or len(per_view) <= 2:
-            return sorted(rejected)
+        if len(per_view) <= 2:
+            break
+        broken = {v for a, b, _, _ in graph.broken_pairs(rec, options) for v in (a, b)}
+        worst = min(broken or per_view, key=per_view.get)
+        if not broken and per_view[worst] >= options.min_view_consistency:
+            break
         for image in list(rec.images.values()):
             if image.name == worst and image.has_pose:
                 rec.deregister_frame(image.frame_id)
         rejected.append(worst)
+    return sorted(rejected)
 
 
 def _database_stats(db_path: Path, names: list[str]) -> dict:
