@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def register(subparsers) -> None:
@@ -19,7 +20,7 @@ def register(subparsers) -> None:
     p.add_argument("--intrinsics", metavar="CAMERAS_JSON", help="known intrinsics: a cameras.json whose first camera's K and size are used (and kept fixed)")
     p.add_argument("--no-masks", action="store_true", help="ignore the alpha channel (extract features everywhere)")
     p.add_argument("--reference", metavar="CAMERAS_JSON", help="reference cameras (matched by image name): print and write rotation and centre errors after a Sim(3) alignment")
-    p.add_argument("--max-features", type=int, default=16384, help="SIFT features per image (default: %(default)s)")
+    p.add_argument("--max-features", type=int, default=None, help="SIFT features per image (default: ColmapOptions', 8192)")
     p.add_argument("--seed", type=int, default=0, help="COLMAP random seed (default: %(default)s)")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's log")
     p.set_defaults(func=run)
@@ -52,7 +53,11 @@ def run(args: argparse.Namespace) -> int:
     from p2v.io import write_json
 
     images = collect_images(args.images)
-    options = ColmapOptions(camera_model=args.camera_model, use_masks=not args.no_masks, max_num_features=args.max_features, seed=args.seed, verbose=args.verbose)
+    options = ColmapOptions(camera_model=args.camera_model, use_masks=not args.no_masks, seed=args.seed, verbose=args.verbose)
+    if args.max_features is not None:
+        if args.max_features < 1:
+            raise P2VError(f"--max-features must be at least 1, got {args.max_features}")
+        options.max_num_features = args.max_features
     if args.intrinsics:
         cams, _ = read_cameras_json(args.intrinsics, dtype=torch.float64)
         if len(cams) == 0:
@@ -72,6 +77,13 @@ def run(args: argparse.Namespace) -> int:
           f"mean reprojection error {rep['mean_reprojection_error']:.3f} px, {rep['seconds']:.1f} s")
     if result.dropped:
         print(f"dropped: {', '.join(result.dropped)}")
+    check = rep.get("check") or {}
+    if check and not check.get("passed", True):
+        print(
+            f"warning: the model failed the epipolar check (consistency {check.get('consistency', float('nan')):.3f},"
+            f" {check.get('points_per_view', 0):.0f} points per view); treat these poses with care",
+            file=sys.stderr,
+        )
     cam = rep["camera_params"]
     print(f"camera {cam['model']} {cam['width']}×{cam['height']}: {', '.join(f'{x:.4g}' for x in cam['params'])}")
 

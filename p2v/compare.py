@@ -49,6 +49,7 @@ class CompareConfig:
     fscore: bool = True
     uncalibrated_model: str | None = None
     calibrated_model: str | None = None
+    bf16: bool = True  # the inference fast path's bf16 (where the CPU has it)
 
 
 def resample_to_frame(prob: torch.Tensor, src_grid, dst_grid, dst_to_src: np.ndarray) -> torch.Tensor:
@@ -102,11 +103,11 @@ def compare(cfg: CompareConfig, progress: bool = True) -> dict[str, Any]:
     cal = cal_meta = None
     if any(r.startswith("calibrated") for r in cfg.routes):
         cal, cal_meta = load_checkpoint(resolve_model(cfg.calibrated_model, "calibrated"))
-    from p2v.train import to_channels_last
+    from p2v.models.inference import inference_autocast, inference_model
 
-    to_channels_last(uncal)
+    uncal = inference_model(uncal, "cpu", cfg.bf16)
     if cal is not None:
-        to_channels_last(cal)
+        cal = inference_model(cal, "cpu", cfg.bf16)
     resolution = uncal_meta["model_config"]["resolution"]
     pre = Preprocess(train=False)
     ds = R2N2Dataset(cfg.data, split=cfg.subset, n_views=views[-1], resolution=resolution, split_file=cfg.split_file, categories=cfg.categories, preprocess=pre, random_views=False, max_objects_per_category=cfg.max_objects_per_category)
@@ -133,7 +134,8 @@ def compare(cfg: CompareConfig, progress: bool = True) -> dict[str, Any]:
             sample = collate([ds[idx]])
             tax, mid = sample["taxonomy_id"][0], sample["model_id"][0]
             t0 = time.perf_counter()
-            u_pred = predict_view_counts(uncal, u_route, sample, views)
+            with inference_autocast(uncal):
+                u_pred = predict_view_counts(uncal, u_route, sample, views)
             dt = (time.perf_counter() - t0) / len(views)
             if "uncalibrated" in cfg.routes:
                 for n in views:
@@ -142,7 +144,8 @@ def compare(cfg: CompareConfig, progress: bool = True) -> dict[str, Any]:
             if "calibrated-gt" in cfg.routes:
                 for n in views:
                     t0 = time.perf_counter()
-                    prob = c_route.forward(cal, sample, n).volume[0]
+                    with inference_autocast(cal):
+                        prob = c_route.forward(cal, sample, n).volume[0]
                     seconds[("calibrated-gt", n)] += time.perf_counter() - t0
                     score("calibrated-gt", n, sample, prob)
             colmap_routes = [r for r in cfg.routes if r.startswith("calibrated-colmap")]
@@ -181,12 +184,14 @@ def compare(cfg: CompareConfig, progress: bool = True) -> dict[str, Any]:
                         aligned, _, errs = align_cameras(est_in, ref)
                         pose_errors[n].extend(np.asarray(errs["rotation_deg"]).tolist())
                         sub.update(K=aligned.K[None], R=aligned.R[None], t=aligned.t[None], image_size=aligned.size[None])
-                        prob = c_route.forward(cal, sub, len(keep)).volume[0]
+                        with inference_autocast(cal):
+                            prob = c_route.forward(cal, sub, len(keep)).volume[0]
                     else:
                         normed, _ = normalize_frame(est_in, result.points)
                         own = GridPlacement(resolution)
                         sub.update(K=normed.K[None], R=normed.R[None], t=normed.t[None], image_size=normed.size[None], grid_translate=torch.tensor([own.translate]), grid_scale=torch.tensor([own.scale]))
-                        prob_n = c_route.forward(cal, sub, len(keep)).volume[0]
+                        with inference_autocast(cal):
+                            prob_n = c_route.forward(cal, sub, len(keep)).volume[0]
                         # Similarity taking data-set-frame points into the normalised frame, from the camera centres.
                         s, Rm, tv = umeyama(ref.centers.double().numpy(), normed.centers.double().numpy())
                         m = np.eye(4)

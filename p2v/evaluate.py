@@ -7,7 +7,9 @@ upsamples 64³/128³ predictions to 256³ before the IoU, against 256³ ground t
 
 Pix2Vox++ is evaluated efficiently: each sample's views go through encoder and decoder once
 (as many as the largest view count), and the fusion + refiner run per view count on the
-first n coarse volumes, which gives exactly the result of a separate forward pass.
+first n coarse volumes, which gives exactly the result of a separate forward pass. The
+model runs through the inference fast path (``EvalConfig.fast``, see
+:mod:`p2v.models.inference`); ``scripts/bench.py`` checks that its IoU matches fp32.
 """
 
 from __future__ import annotations
@@ -34,7 +36,8 @@ class EvalConfig:
     hires: int | None = None  # 256: the high-resolution protocol
     batch_size: int = 8
     workers: int = 2
-    bf16: bool = True
+    bf16: bool = True  # bf16 weights + autocast where the device has bf16 (fast path only)
+    fast: bool = True  # p2v.models.inference fast path on a copy of the model; False: the model as it is, fp32
 
 
 def predict_view_counts(model: nn.Module, route, batch: dict[str, Any], view_counts: tuple[int, ...]) -> dict[int, torch.Tensor]:
@@ -67,11 +70,11 @@ def evaluate(model: nn.Module, route, dataset, cfg: EvalConfig, device: torch.de
 
     from p2v.data.r2n2 import collate
     from p2v.metrics import MetricAccumulator, fscore, iou, upsample_volume
-    from p2v.train import autocast, bf16_supported, to_channels_last, to_device
+    from p2v.models.inference import inference_autocast, inference_model
+    from p2v.train import to_device
 
     device = torch.device(device)
-    use_bf16 = cfg.bf16 and bf16_supported(device)
-    to_channels_last(model.eval().to(device))
+    model = inference_model(model, device, cfg.bf16) if cfg.fast else model.eval().to(device)
     loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers, collate_fn=collate)
     from p2v.synth import CATEGORIES
 
@@ -84,7 +87,7 @@ def evaluate(model: nn.Module, route, dataset, cfg: EvalConfig, device: torch.de
             raise P2VError(f"evaluation needs {counts[-1]} views per sample, the data set yields {batch['images'].shape[1]}")
         batch = to_device(batch, device)
         t0 = time.perf_counter()
-        with autocast(device, use_bf16):
+        with inference_autocast(model, device):
             preds = predict_view_counts(model, route, batch, counts)
         seconds += time.perf_counter() - t0
         n_samples += batch["images"].shape[0]

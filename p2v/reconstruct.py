@@ -4,6 +4,12 @@
 in chunks (bounded memory for hundreds of views) and fused once over all coarse volumes,
 which is exactly the one-batch result. ``reconstruct_calibrated`` runs the LSM-style model
 with cameras in the grid frame.
+
+Both run the inference fast path by default (``fast=True``):
+:func:`p2v.models.inference.inference_model` — BatchNorm folded, channels-last, bf16 weights
+and autocast where the device has bf16 — on a copy of the model, which is made once per
+call unless the caller passes a model that is already prepared (do that when
+reconstructing many objects). ``fast=False`` runs the model as it is, in float32.
 """
 
 from __future__ import annotations
@@ -26,38 +32,54 @@ class Reconstruction:
     info: dict[str, Any] = field(default_factory=dict)
 
 
+def _runnable(model: nn.Module, device: torch.device, bf16: bool, fast: bool) -> nn.Module:
+    from p2v.models.inference import inference_model
+
+    if fast:
+        return inference_model(model, device, bf16)
+    return model.eval().to(device)
+
+
 @torch.inference_mode()
-def reconstruct_uncalibrated(model: nn.Module, images: torch.Tensor, chunk: int = 16, device: str | torch.device = "cpu", bf16: bool = True) -> Reconstruction:
+def reconstruct_uncalibrated(
+    model: nn.Module, images: torch.Tensor, chunk: int = 16, device: str | torch.device = "cpu", bf16: bool = True, fast: bool = True
+) -> Reconstruction:
     """``images`` (V, 3, 224, 224) preprocessed views of one object → occupancy probabilities."""
-    from p2v.train import autocast, bf16_supported, to_channels_last
+    from p2v.models.inference import inference_autocast
 
     device = torch.device(device)
-    use_bf16 = bf16 and bf16_supported(device)
-    to_channels_last(model.eval().to(device))
+    net = _runnable(model, device, bf16, fast)
     coarse, context = [], []
-    with autocast(device, use_bf16):
+    with inference_autocast(net, device):
         for s in range(0, images.shape[0], chunk):
-            c, ctx = model.encode_decode(images[s : s + chunk].to(device))
-            coarse.append(c.float())
-            context.append(ctx.float())
-    coarse_t, context_t = torch.cat(coarse), torch.cat(context)
-    out = model.fuse_and_refine(coarse_t, context_t, coarse_t.shape[0])
+            c, ctx = net.encode_decode(images[s : s + chunk].to(device))
+            coarse.append(c)
+            context.append(ctx)
+        coarse_t, context_t = torch.cat(coarse), torch.cat(context)
+        out = net.fuse_and_refine(coarse_t, context_t, coarse_t.shape[0])
     prob = out.volume[0].float().cpu().numpy()
-    res = model.config.resolution
+    res = net.config.resolution
     return Reconstruction(prob, DEFAULT_GRID.with_resolution(res), "uncalibrated", {"views": int(images.shape[0])})
 
 
 @torch.inference_mode()
-def reconstruct_calibrated(model: nn.Module, images: torch.Tensor, cameras, placement: GridPlacement | None = None, device: str | torch.device = "cpu", bf16: bool = True) -> Reconstruction:
+def reconstruct_calibrated(
+    model: nn.Module,
+    images: torch.Tensor,
+    cameras,
+    placement: GridPlacement | None = None,
+    device: str | torch.device = "cpu",
+    bf16: bool = True,
+    fast: bool = True,
+) -> Reconstruction:
     """``images`` (V, 3, H, W) with ``cameras`` (batch V, matching the images) in the grid frame."""
-    from p2v.train import autocast, bf16_supported
+    from p2v.models.inference import inference_autocast
 
     device = torch.device(device)
-    use_bf16 = bf16 and bf16_supported(device)
-    placement = placement or DEFAULT_GRID.with_resolution(model.config.resolution)
-    model.eval().to(device)
-    with autocast(device, use_bf16):
-        out = model(
+    net = _runnable(model, device, bf16, fast)
+    placement = placement or DEFAULT_GRID.with_resolution(net.config.resolution)
+    with inference_autocast(net, device):
+        out = net(
             images[None].to(device),
             cameras.K[None].float().to(device),
             cameras.R[None].float().to(device),

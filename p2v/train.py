@@ -51,7 +51,7 @@ import torch
 from torch import nn
 
 from p2v.errors import P2VError
-from p2v.models.inference import to_channels_last  # re-exported: reconstruct, evaluate and compare import it from here
+from p2v.models.inference import bf16_supported, to_channels_last  # re-exported
 
 
 @dataclass
@@ -78,7 +78,7 @@ class TrainConfig:
     batch_size: int = 32
     workers: int = 2
     seed: int = 0
-    bf16: bool = False  # bf16 autocast: measured slower than fp32 for 3-D conv backward on these CPUs
+    bf16: bool = True  # bf16 autocast where the device has bf16 (AVX-512/AMX CPU, GPU): 2.4x fp32 here, same IoU (scripts/bench_train.py)
     dtype: str = "float32"  # "float64": weights and data in double (exact comparisons of runs, ~2.5x slower on CPU)
     channels_last: bool = True
     random_yaw: bool = False  # calibrated route: rotate each scene about +Y (cameras + voxels)
@@ -116,13 +116,6 @@ def default_stages(route: str, stage1_epochs: int, stage2_epochs: int, max_views
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def bf16_supported(device: torch.device) -> bool:
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    cap = torch.backends.cpu.get_cpu_capability()
-    return "AVX512" in cap or "AMX" in cap
 
 
 def autocast(device: torch.device, enabled: bool):
@@ -656,7 +649,17 @@ def train(cfg: TrainConfig, device: str | torch.device | None = None, progress: 
     model_config = route.model_config(model)
 
     max_views = max(s.max_views for s in cfg.stages)
-    train_set = make_dataset(cfg, "train", max_views, train=True, augment=cfg.augment)
+    # One training set per view count a stage draws (the single-view stage decodes one image
+    # per sample, not max_views); the hash does not depend on the view count.
+    train_sets: dict[int, Any] = {}
+
+    def train_set_for(n_views: int):
+        if n_views not in train_sets:
+            train_sets.clear()  # one at a time: its image cache is the memory that matters
+            train_sets[n_views] = make_dataset(cfg, "train", n_views, train=True, augment=cfg.augment)
+        return train_sets[n_views]
+
+    train_set = train_set_for(cfg.stages[0].max_views)
     val_views_all = cfg.val_views or max_views
     try:
         val_set = make_dataset(cfg, "val", val_views_all, train=False)
@@ -740,6 +743,7 @@ def train(cfg: TrainConfig, device: str | torch.device | None = None, progress: 
             opt.load_state_dict(opt_state)
             sched.load_state_dict(sched_state)
         first = start_epoch if si == start_stage else 0
+        train_set = train_set_for(stage.max_views)
         for epoch in range(first, stage.epochs):
             seed_everything(_epoch_seed(cfg.seed, global_epoch, ranks.rank))  # what is not tied to a sample
             shared_seed = _epoch_seed(cfg.seed, global_epoch)  # data order, samples, views: alike on all ranks

@@ -15,7 +15,9 @@ row are interleaved (reference, fast, compiled, reference, ...) so that a change
 load hits them alike; min/median/max are reported with the load average. F32 also gets a
 thread sweep of the fast path. The accuracy guard runs the bundled (or ``--model``)
 Pix2Vox++/F 32³ weights over the test split of ``--data`` and compares the mean IoU@0.3 of
-the fast (and compiled) path with fp32.
+the fast (and compiled) path with fp32. The eval guard does the same through
+``p2v.evaluate.evaluate`` for both routes (bundled Pix2Vox++/F and LSM-Ctx-Fusion, or
+``--model`` / ``--lsm-model``): the numbers ``p2v eval`` prints, fp32 against its default.
 
     python scripts/bench.py --data data/r2n2 --out bench.json [--compile]
 """
@@ -109,23 +111,11 @@ def naive_lsm_forward(
     return torch.sigmoid(model.unet3d(fused))
 
 
-class VolumeOnly(nn.Module):
-    """Wraps a model so that it returns the volume tensor (what ``torch.compile`` traces)."""
-
-    def __init__(self, model: nn.Module):
-        super().__init__()
-        self.model = model
-
-    def forward(self, *args: Tensor) -> Tensor:
-        return self.model(*args).volume
-
-
 def compile_model(model: nn.Module, mode: str | None) -> nn.Module:
-    """``torch.compile`` with inductor weight freezing (constant-folds and prepacks the weights)."""
-    import torch._inductor.config as inductor_config
+    """:func:`p2v.models.inference.compile_for_inference` (inductor, weight freezing)."""
+    from p2v.models.inference import compile_for_inference
 
-    inductor_config.freezing = True
-    return torch.compile(VolumeOnly(model), mode=mode, dynamic=False)
+    return compile_for_inference(model, mode)
 
 
 # ----------------------------------------------------------------------------- rows
@@ -304,6 +294,40 @@ def accuracy_guard(
     return out
 
 
+def eval_guard(data: str, route_name: str, model_stem: str | None, views: list[int], limit: int | None) -> dict[str, Any]:
+    """What ``p2v eval`` reports (mean IoU@0.3 over the test samples), fp32 against the fast path.
+
+    Both go through :func:`p2v.evaluate.evaluate`: ``fast=False, bf16=False`` runs the
+    loaded model as it is in float32, the default config runs it the way ``p2v eval`` does.
+    """
+    from torch.utils.data import Subset
+
+    from p2v.checkpoint import load_checkpoint, resolve_model
+    from p2v.data.augment import Preprocess
+    from p2v.data.r2n2 import R2N2Dataset
+    from p2v.evaluate import EvalConfig, evaluate
+    from p2v.routes import get_route
+
+    stem = resolve_model(model_stem, route_name)
+    model, meta = load_checkpoint(stem)
+    ds = R2N2Dataset(data, split="test", n_views=max(views), resolution=meta["model_config"]["resolution"], preprocess=Preprocess(train=False), random_views=False)
+    if limit is not None:
+        ds = Subset(ds, range(min(limit, len(ds))))
+    route = get_route(meta["route"])
+    out: dict[str, Any] = {"model": str(stem), "route": route.name, "samples": len(ds), "threshold": 0.3}
+    summaries = {}
+    for name, fast in (("fp32", False), ("fast", True)):
+        cfg = EvalConfig(view_counts=tuple(views), fscore=False, workers=1, fast=fast, bf16=fast)
+        summaries[name] = evaluate(model, route, ds, cfg, progress=False)
+        out[f"seconds_per_sample_{name}"] = summaries[name]["seconds_per_sample"]
+    for v in views:
+        a, b = (summaries[k]["results"][str(v)]["mean_over_samples"]["iou@0.3"] for k in ("fp32", "fast"))
+        out[str(v)] = {"iou_fp32": a, "iou_fast": b, "iou_diff_fast": b - a, "within_0.002": abs(b - a) <= 0.002}
+        print(f"eval guard {route.name} {v} views ({len(ds)} samples): fp32 {a:.4f}  fast {b:.4f}  diff {b - a:+.5f}", flush=True)
+    out["speedup_eval"] = out["seconds_per_sample_fp32"] / out["seconds_per_sample_fast"]
+    return out
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -330,6 +354,8 @@ def main() -> None:
     ap.add_argument("--model", default=None, help="Pix2Vox++ checkpoint for the guard (default: the bundled F 32³ weights)")
     ap.add_argument("--guard-views", type=int, nargs="+", default=[1, 8])
     ap.add_argument("--guard-limit", type=int, default=None, help="first N test samples only")
+    ap.add_argument("--lsm-model", default=None, help="LSM checkpoint for the calibrated guard (default: the bundled LSM-Ctx-Fusion)")
+    ap.add_argument("--no-eval-guard", action="store_true", help="skip the p2v-eval guard of both routes")
     args = ap.parse_args()
 
     from p2v.train import bf16_supported
@@ -369,6 +395,11 @@ def main() -> None:
         results["accuracy_guard"] = accuracy_guard(
             args.data, args.model, args.guard_views, use_bf16, dev, args.compile, args.compile_mode, args.guard_limit
         )
+        if not args.no_eval_guard:
+            results["eval_guard"] = {
+                "uncalibrated": eval_guard(args.data, "uncalibrated", args.model, args.guard_views, args.guard_limit),
+                "calibrated": eval_guard(args.data, "calibrated", args.lsm_model, args.guard_views, args.guard_limit),
+            }
     results["load_end"] = load()
     with open(args.out, "w") as fh:
         json.dump(results, fh, indent=2)

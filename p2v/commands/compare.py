@@ -20,6 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--categories")
     p.add_argument("--max-objects-per-category", type=int)
     p.add_argument("--no-fscore", action="store_true")
+    p.add_argument("--fp32", action="store_true", help="float32 throughout (default: bf16 weights and autocast where the CPU or GPU supports bf16)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=run)
 
@@ -70,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         out=args.out,
         views=tuple(args.views),
         routes=tuple(args.routes),
+        bf16=not args.fp32,
         split_file=args.split_file,
         subset=args.subset,
         categories=args.categories.split(",") if args.categories else None,

@@ -21,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-objects-per-category", type=int)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--fp32", action="store_true", help="float32 throughout (default: bf16 weights and autocast where the CPU or GPU supports bf16)")
     p.add_argument("--out", required=True, help="folder for eval.json, eval.md, iou_vs_views.png")
     p.set_defaults(func=run)
 
@@ -67,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         def gt_hires(model_id: str, taxonomy_id: str) -> np.ndarray:
             return read_binvox(root / taxonomy_id / model_id / "model.binvox")[0].astype(np.float32)
 
-    cfg = EvalConfig(view_counts=tuple(args.views), thresholds=tuple(args.thresholds), fscore=not args.no_fscore, hires=args.hires, batch_size=args.batch_size, workers=args.workers)
+    cfg = EvalConfig(view_counts=tuple(args.views), thresholds=tuple(args.thresholds), fscore=not args.no_fscore, hires=args.hires, batch_size=args.batch_size, workers=args.workers, bf16=not args.fp32)
     summary = evaluate(model, route, dataset, cfg, gt_hires=gt_hires)
     summary.update(model=str(stem), route=route.name, model_config=meta["model_config"], data=str(args.data), subset=args.subset)
     out = Path(args.out)

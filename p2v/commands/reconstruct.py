@@ -29,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threshold", type=float, default=0.3, help="occupancy threshold for binvox and mesh")
     p.add_argument("--formats", default="obj,ply,glb", help="mesh formats to write")
     p.add_argument("--chunk", type=int, default=16, help="views per encoder/decoder batch (bounded memory for many views)")
+    p.add_argument("--fp32", action="store_true", help="float32 throughout (default: bf16 weights and autocast where the CPU or GPU supports bf16)")
     p.add_argument("--no-preview", action="store_true")
     p.set_defaults(func=run)
 
@@ -45,6 +46,9 @@ def _poses_from_source(source: str, image_paths: list[Path], rgba: list, out: Pa
         t0 = time.perf_counter()
         res = estimate_poses(image_paths, out / "colmap", ColmapOptions())
         report["pose_estimation"] = {**res.report, "seconds": time.perf_counter() - t0}
+        check = res.report.get("check") or {}
+        if check and not check.get("passed", True):
+            print("p2v reconstruct: warning: the COLMAP model failed the epipolar check; the calibrated result may be off", file=sys.stderr)
         return res.cameras, res.registered, res.points, "colmap"
     path = Path(source)
     if path.is_dir():
@@ -104,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
                 report["similarity_colmap_to_grid"] = sim.matrix().tolist()
             views, cams_prep, info = prepare_views([rgba[i] for i in keep], cams, mask_mode=args.mask)
             lsm, meta = load_checkpoint(resolve_model(args.lsm_model, "calibrated"))
-            recon = reconstruct_calibrated(lsm, views, cams_prep)
+            recon = reconstruct_calibrated(lsm, views, cams_prep, bf16=not args.fp32)
             report.update(route="calibrated", model=meta.get("name", str(args.lsm_model or "bundled")), views_used=[paths[i].name for i in keep], dropped=[p.name for i, p in enumerate(paths) if i not in keep])
         except PoseEstimationError as e:
             print(f"p2v reconstruct: pose estimation failed ({e}); falling back to the uncalibrated route", file=sys.stderr)
@@ -112,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     if recon is None:
         views, _, info = prepare_views(rgba, None, mask_mode=args.mask)
         model, meta = load_checkpoint(resolve_model(args.model, "uncalibrated"))
-        recon = reconstruct_uncalibrated(model, views, chunk=args.chunk)
+        recon = reconstruct_uncalibrated(model, views, chunk=args.chunk, bf16=not args.fp32)
     report["seconds"] = time.perf_counter() - t0
     report["mask"] = info if isinstance(info, dict) else {}
 

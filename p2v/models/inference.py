@@ -21,7 +21,13 @@ Nothing here changes what a trained network computes beyond rounding; it changes
   in them, so each one's share is computed as one extra output channel of the convolution
   that reads it anyway (9 -> 10 channels costs the same as 9 -> 9 in oneDNN), and the shares
   are summed in float32. The 36-channel concatenation and the 36 -> 1 convolution go.
-* :func:`prepare_for_inference` does all of it plus channels-last, in place.
+* :func:`pool_before_relu` swaps every ReLU that is directly followed by a max pooling (the
+  ResNet stem, the encoder's pooled blocks): ``maxpool(relu(x)) == relu(maxpool(x))``
+  exactly, and the ReLU then touches a quarter of the values.
+* :func:`prepare_for_inference` does all of it plus channels-last, in place;
+  :func:`inference_model` makes such a copy (the original stays usable) and
+  :func:`inference_autocast` is the autocast context that goes with it. ``p2v reconstruct``,
+  ``p2v eval`` and ``p2v compare`` run through these two.
 
 The model must be in eval mode (BatchNorm's running statistics are what gets folded); the
 result is for inference only (folded layers cannot be trained or loaded back into the
@@ -29,6 +35,9 @@ unfolded layout). Fold a copy when the original must stay usable.
 """
 
 from __future__ import annotations
+
+import contextlib
+import copy
 
 import torch
 import torch.nn.functional as F
@@ -221,6 +230,26 @@ def _conv3d_from(weight: Tensor, bias: Tensor, like: nn.Conv3d) -> nn.Conv3d:
     return conv
 
 
+def pool_before_relu(model: nn.Module) -> int:
+    """In every :class:`torch.nn.Sequential`, run a MaxPool that directly follows a ReLU
+    (Identity layers in between, e.g. folded BatchNorms, are skipped over) before the ReLU.
+
+    Exact: ReLU is monotone, so it commutes with taking a maximum (max pooling pads with
+    -inf, which never wins a window). In place; returns the number of swaps.
+    """
+    swaps = 0
+    for module in list(model.modules()):
+        if not isinstance(module, nn.Sequential):
+            continue
+        names = [n for n in module._modules if not isinstance(module._modules[n], nn.Identity)]
+        for a, b in zip(names, names[1:]):
+            relu, pool = module._modules[a], module._modules[b]
+            if type(relu) is nn.ReLU and isinstance(pool, (nn.MaxPool1d, nn.MaxPool2d, nn.MaxPool3d)):
+                module._modules[a], module._modules[b] = pool, relu
+                swaps += 1
+    return swaps
+
+
 def use_fast_fusion(model: nn.Module) -> int:
     """Replace every (BatchNorm-folded) MultiScaleContextFusion by a :class:`FastMultiScaleContextFusion`; in place."""
     n = 0
@@ -281,6 +310,75 @@ def to_channels_last(model: nn.Module) -> nn.Module:
     return model
 
 
+PREPARED = "p2v_inference"  # attribute set by prepare_for_inference: {"bf16": bool}
+
+
+def bf16_supported(device: torch.device) -> bool:
+    """bf16 pays on this device: a CUDA GPU that supports it, or a CPU with AVX-512(-BF16)/AMX."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    cap = torch.backends.cpu.get_cpu_capability()
+    return "AVX512" in cap or "AMX" in cap
+
+
+def is_prepared(model: nn.Module) -> bool:
+    return getattr(model, PREPARED, None) is not None
+
+
+def inference_model(model: nn.Module, device: str | torch.device = "cpu", bf16: bool = True) -> nn.Module:
+    """The fast inference form of ``model`` on ``device``.
+
+    A prepared copy (:func:`prepare_for_inference`, bf16 when ``bf16`` and the device
+    supports it); the original stays as it was. A model that is already prepared is moved to
+    ``device`` and returned as it is. Run it under :func:`inference_autocast`.
+    """
+    device = torch.device(device)
+    if is_prepared(model):
+        return model.to(device)
+    was_training = model.training
+    fast = copy.deepcopy(model.eval()).to(device)
+    model.train(was_training)
+    return prepare_for_inference(fast, bf16=bf16 and bf16_supported(device))
+
+
+def inference_autocast(model: nn.Module, device: str | torch.device = "cpu"):
+    """bf16 autocast when ``model`` was prepared with bf16 weights, else a no-op context."""
+    info = getattr(model, PREPARED, None)
+    if not info or not info["bf16"]:
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+
+
+class VolumeOnly(nn.Module):
+    """Wraps a model so that it returns its output's ``volume`` tensor (what ``torch.compile`` traces)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, *args: Tensor) -> Tensor:
+        return self.model(*args).volume
+
+
+def compile_for_inference(model: nn.Module, mode: str | None = None) -> nn.Module:
+    """``torch.compile`` (inductor, weight freezing: constant-folded, prepacked weights) of a
+    prepared model; the result returns the occupancy volume tensor.
+
+    Each new input shape (view count) compiles anew: tens of seconds cold, a few seconds with
+    inductor's on-disk cache. It pays off for a long-running service that sees the same view
+    counts many times (``scripts/bench.py --compile`` measures both), not for one
+    reconstruction or one evaluation run. Call it under ``torch.inference_mode()``.
+    """
+    import torch._inductor.config as inductor_config
+
+    if not is_prepared(model):
+        raise ValueError("compile_for_inference expects a model from prepare_for_inference or inference_model")
+    inductor_config.freezing = True
+    compiled = torch.compile(VolumeOnly(model), mode=mode, dynamic=False)
+    setattr(compiled, PREPARED, getattr(model, PREPARED))
+    return compiled
+
+
 def prepare_for_inference(
     model: nn.Module,
     bf16: bool = False,
@@ -289,7 +387,7 @@ def prepare_for_inference(
     gemm_deconv: bool = True,
     fast_fusion: bool = True,
 ) -> nn.Module:
-    """Eval mode, BatchNorm folded, channels-last, bf16 weights when ``bf16``, big transposed
+    """Eval mode, max pooling before ReLU, BatchNorm folded, channels-last, bf16 weights when ``bf16``, big transposed
     convolutions as matrix products (``gemm_deconv``), the concatenation-free multi-scale
     context-aware fusion (``fast_fusion``, needs ``fold``); in place.
 
@@ -299,6 +397,8 @@ def prepare_for_inference(
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
+    setattr(model, PREPARED, {"bf16": bool(bf16)})
+    pool_before_relu(model)
     if fold:
         fold_batchnorm(model)
         if fast_fusion:
@@ -315,8 +415,14 @@ def prepare_for_inference(
 __all__ = [
     "FastMultiScaleContextFusion",
     "GemmConvTranspose3d",
+    "bf16_supported",
     "cast_weights",
     "fold_batchnorm",
+    "inference_autocast",
+    "inference_model",
+    "compile_for_inference",
+    "is_prepared",
+    "pool_before_relu",
     "prepare_for_inference",
     "to_channels_last",
     "use_fast_fusion",

@@ -1,0 +1,152 @@
+"""The inference fast path (p2v.models.inference): same results as the plain model, original untouched."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from p2v.models import MultiScaleContextFusion, build_model
+from p2v.models.inference import (
+    FastMultiScaleContextFusion,
+    GemmConvTranspose3d,
+    fold_batchnorm,
+    inference_autocast,
+    inference_model,
+    is_prepared,
+    pool_before_relu,
+    prepare_for_inference,
+    use_fast_fusion,
+)
+
+
+def _randomise_batchnorm(model: nn.Module, seed: int = 0) -> nn.Module:
+    """Non-trivial running statistics and affine parameters, so that folding has work to do."""
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            n = m.num_features
+            m.running_mean.copy_(torch.randn(n, generator=g) * 0.1)
+            m.running_var.copy_(torch.rand(n, generator=g) * 0.5 + 0.75)
+            m.weight.data.copy_(torch.rand(n, generator=g) * 0.5 + 0.75)
+            m.bias.data.copy_(torch.randn(n, generator=g) * 0.1)
+    return model
+
+
+def _norms(model: nn.Module) -> int:
+    return sum(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in model.modules())
+
+
+@pytest.fixture(scope="module")
+def f32_model():
+    torch.manual_seed(0)
+    return _randomise_batchnorm(build_model("F", 32)).eval()
+
+
+def test_fold_batchnorm_keeps_the_output_and_removes_every_norm(f32_model):
+    x = torch.randn(1, 2, 3, 224, 224)
+    with torch.inference_mode():
+        ref = f32_model(x).volume
+        folded = copy.deepcopy(f32_model)
+        n = fold_batchnorm(folded)
+        out = folded(x).volume
+    assert n == _norms(f32_model) and _norms(folded) == 0
+    assert torch.allclose(out, ref, atol=1e-5), float((out - ref).abs().max())
+    with pytest.raises(RuntimeError, match="eval mode"):
+        fold_batchnorm(copy.deepcopy(f32_model).train())
+
+
+def test_pool_before_relu_is_exact_and_finds_the_encoder_pools(f32_model):
+    x = torch.randn(2, 3, 224, 224)
+    swapped = copy.deepcopy(f32_model)
+    # the ResNet stem (relu, maxpool) and the encoder's two pooled conv blocks
+    assert pool_before_relu(swapped) == 3
+    with torch.inference_mode():
+        assert torch.equal(swapped.encoder(x), f32_model.encoder(x))
+    stem = list(swapped.encoder.backbone.children())
+    assert isinstance(stem[2], nn.MaxPool2d) and isinstance(stem[3], nn.ReLU)
+
+
+@pytest.mark.parametrize("size", [2, 3])  # 2³: the matrix product; 3³ > max_voxels: the convolution fallback
+def test_gemm_conv_transpose_equals_the_convolution(size):
+    torch.manual_seed(1)
+    conv = nn.ConvTranspose3d(16, 8, kernel_size=4, stride=2, padding=1, bias=True).eval()
+    gemm = GemmConvTranspose3d(conv)
+    x = torch.randn(3, 16, size, size, size)
+    with torch.inference_mode():
+        ref, out = conv(x), gemm(x)
+    assert out.shape == ref.shape
+    assert torch.allclose(out, ref, atol=1e-5), float((out - ref).abs().max())
+    assert torch.equal(gemm.weight, conv.weight.detach())
+
+
+@pytest.mark.parametrize("views", [1, 3])
+def test_fast_fusion_equals_the_multi_scale_context_fusion(views):
+    torch.manual_seed(2)
+    fusion = _randomise_batchnorm(MultiScaleContextFusion(9, 9, clamp=True)).eval()
+    fold_batchnorm(fusion)
+    holder = nn.Sequential(fusion)
+    assert use_fast_fusion(holder) == 1
+    fast = holder[0]
+    assert isinstance(fast, FastMultiScaleContextFusion)
+    context, values = torch.randn(2 * views, 9, 8, 8, 8), torch.rand(2 * views, 1, 8, 8, 8)
+    with torch.inference_mode():
+        ref_v, ref_w = fusion(context, values, views)
+        out_v, out_w = fast(context, values, views)
+    assert torch.allclose(out_v, ref_v, atol=1e-5)
+    assert torch.allclose(out_w, ref_w, atol=1e-5)
+
+
+def test_prepared_model_matches_fp32_and_bf16_stays_close(f32_model):
+    x = torch.randn(1, 3, 3, 224, 224)
+    with torch.inference_mode():
+        ref = f32_model(x).volume
+        fp32 = prepare_for_inference(copy.deepcopy(f32_model), bf16=False)
+        out = fp32(x).volume
+        bf16 = prepare_for_inference(copy.deepcopy(f32_model), bf16=True)
+        with inference_autocast(bf16):
+            low = bf16(x).volume.float()
+    assert torch.allclose(out, ref, atol=1e-5), float((out - ref).abs().max())
+    assert float((low - ref).abs().max()) < 0.05
+    agree = ((low >= 0.3) == (ref >= 0.3)).float().mean()
+    assert agree > 0.99
+
+
+def test_inference_model_copies_and_leaves_the_original_trainable(f32_model):
+    original = copy.deepcopy(f32_model).train()
+    before = {k: v.clone() for k, v in original.state_dict().items()}
+    fast = inference_model(original, "cpu", bf16=False)
+    assert fast is not original and is_prepared(fast) and not is_prepared(original)
+    assert original.training and all(p.requires_grad for p in original.parameters())
+    assert _norms(original) == _norms(f32_model) and _norms(fast) == 0
+    after = original.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    assert inference_model(fast, "cpu") is fast  # already prepared: used as it is
+    assert isinstance(inference_autocast(fast), type(inference_autocast(nn.Linear(1, 1))))  # fp32: a no-op context
+
+
+def test_reconstruct_fast_path_matches_the_plain_model(f32_model):
+    from p2v.reconstruct import reconstruct_uncalibrated
+
+    images = torch.randn(4, 3, 224, 224)
+    fast = reconstruct_uncalibrated(f32_model, images, chunk=3, bf16=False).probabilities
+    plain = reconstruct_uncalibrated(f32_model, images, chunk=4, bf16=False, fast=False).probabilities
+    assert np.abs(fast - plain).max() < 1e-5
+
+
+def test_lsm_prepared_matches_fp32():
+    from calib.cameras import r2n2_cameras
+    from lsm_fusion import LSMConfig, LSMFusionNet
+
+    torch.manual_seed(3)
+    model = _randomise_batchnorm(LSMFusionNet(LSMConfig(encoder="resnet", fusion="mctx", grid_channels=8, unet3d_channels=(8, 16, 32)))).eval()
+    meta = np.array([[90.0 * i, 27, 0, 0.8, 25] for i in range(3)])
+    c = r2n2_cameras(meta, 224)
+    args = (torch.randn(1, 3, 3, 224, 224), c.K[None].float(), c.R[None].float(), c.t[None].float(), c.size[None].float(), torch.full((1, 3), -0.5), torch.ones(1))
+    with torch.inference_mode():
+        ref = model(*args).volume
+        out = prepare_for_inference(copy.deepcopy(model), bf16=False)(*args).volume
+    assert torch.allclose(out, ref, atol=1e-5), float((out - ref).abs().max())
