@@ -54,6 +54,7 @@ def train_config(args: argparse.Namespace, fusion: str):
         seed=args.seed,
         random_yaw=True,
         steps_per_epoch=args.steps_per_epoch,
+        bf16=args.bf16,
     )
 
 
@@ -68,6 +69,7 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--train", action="store_true", help="train the three fusions first (resumes finished/partial runs)")
     ap.add_argument("--epochs", type=int, default=8)
+    ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=False, help="bf16 autocast in training (the recorded runs: fp32)")
     ap.add_argument("--steps-per-epoch", type=int, default=30)
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--max-views", type=int, default=4)

@@ -7,9 +7,9 @@
    timed interleaved step by step in one process:
 
    * ``reference``: the official code's way: fp32, eager, NCHW, a Python loop over views.
-   * ``default``: what :func:`p2v.train.train` does by default (views folded into the
-     batch, channels-last, fp32).
-   * ``bf16_all``: plus bf16 autocast everywhere (``--bf16``).
+   * ``fp32``: views folded into the batch, channels-last, fp32 (``p2v train --no-bf16``).
+   * ``bf16_all``: plus bf16 autocast everywhere: what :func:`p2v.train.train` does by
+     default on a CPU with AVX-512/AMX (or a GPU).
    * ``bf16_encoder``: plus bf16 autocast on the 2-D encoder only (its output is cast back
      to float32; decoder, fusion, refiner and loss stay fp32).
    * ``bf16_frozen``: multi-view stage only: bf16 autocast on the frozen encoder + decoder
@@ -113,7 +113,7 @@ class Variant:
 
 VARIANTS = {
     "reference": Variant("reference", channels_last=False, loop_views=True),
-    "default": Variant("default"),
+    "fp32": Variant("fp32"),
     "bf16_all": Variant("bf16_all", bf16="all"),
     "bf16_encoder": Variant("bf16_encoder", bf16="encoder"),
     "bf16_frozen": Variant("bf16_frozen", bf16="frozen"),
@@ -255,8 +255,8 @@ def bench_throughput(
     for v in variants:
         if ref:
             out[v]["speedup_vs_reference"] = out[v]["samples_per_s"] / ref
-        if "default" in out and v != "default":
-            out[v]["speedup_vs_default"] = out[v]["samples_per_s"] / out["default"]["samples_per_s"]
+        if "fp32" in out and v != "fp32":
+            out[v]["speedup_vs_fp32"] = out[v]["samples_per_s"] / out["fp32"]["samples_per_s"]
     out["load"] = load()
     return out
 
@@ -338,11 +338,11 @@ def bench_loader(
 def loader_ratios(train: dict[str, Any], loader: dict[str, Any], max_views: int) -> dict[str, Any]:
     """Each loader rate over the fastest training variant's rate, per stage.
 
-    ``p2v train`` builds one training set with ``max_views`` views per sample for both
-    stages; a single-view stage could load one (``views_1`` rows).
+    ``p2v train`` loads one view per sample in the single-view stage (``views_1`` rows) and
+    ``max_views`` in the multi-view stage.
     """
     out: dict[str, Any] = {}
-    for stage, views in (("single-view", (1, max_views)), ("multi-view", (max_views,))):
+    for stage, views in (("single-view", (1,)), ("multi-view", (max_views,))):
         if stage not in train:
             continue
         rates = {v: r["samples_per_s"] for v, r in train[stage].items() if isinstance(r, dict) and "samples_per_s" in r}
@@ -423,8 +423,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3, help="timed single-view steps per variant")
     ap.add_argument("--cycles", type=int, default=1, help="timed multi-view cycles (of 1..max-views views, one step each) per variant")
     ap.add_argument("--max-views", type=int, default=5, help="multi-view stage: 1..max-views views per batch (p2v train's default 5)")
-    single = ["reference", "default", "bf16_all", "bf16_encoder", "bf16_encoder_fused_adam"]
-    multi = ["reference", "default", "bf16_all", "bf16_encoder", "bf16_frozen"]
+    single = ["reference", "fp32", "bf16_all", "bf16_encoder"]
+    multi = ["reference", "fp32", "bf16_all", "bf16_frozen"]
     ap.add_argument("--variants", nargs="+", default=single, choices=sorted(VARIANTS), help="single-view stage variants")
     ap.add_argument("--multi-view-variants", nargs="+", default=multi, choices=sorted(VARIANTS))
     ap.add_argument("--stages", nargs="+", default=["single-view", "multi-view"], choices=["single-view", "multi-view"])
@@ -432,7 +432,7 @@ def main() -> None:
     ap.add_argument("--loader-workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--loader-batches", type=int, default=None, help="batches per loader epoch (default: the whole split)")
     ap.add_argument("--rss-models", nargs="+", default=["F", "A"], choices=["F", "A"])
-    ap.add_argument("--rss-variants", nargs="+", default=["default", "bf16_encoder"], choices=sorted(VARIANTS))
+    ap.add_argument("--rss-variants", nargs="+", default=["fp32", "bf16_all"], choices=sorted(VARIANTS))
     ap.add_argument("--rss-resolution", type=int, default=128, choices=[32, 64, 128])
     ap.add_argument("--skip", nargs="*", default=[], choices=["train", "loader", "rss"])
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default, one per core)")
