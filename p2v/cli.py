@@ -28,6 +28,9 @@ COMMANDS = [
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="p2v", description="3D object reconstruction from one or more images (Pix2Vox++ and LSM-Ctx-Fusion).")
     parser.add_argument("--debug", action="store_true", help="show the full traceback on errors")
+    parser.add_argument(
+        "--threads", type=int, metavar="N", help="torch threads for the network (default: torch's, one per physical core; data loader workers use one each)"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         try:
@@ -49,6 +52,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from p2v.errors import P2VError
 
+    if args.threads is not None:
+        if args.threads < 1:
+            print(f"p2v: error: --threads must be at least 1, got {args.threads}", file=sys.stderr)
+            return 2
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         result = args.func(args)
     except P2VError as e:

@@ -53,6 +53,31 @@ def test_reconstruct_uncalibrated_writes_everything(checkpoints, tmp_path, capsy
     assert not list(out.glob(".*tmp*")), "no temporary files left behind"
 
 
+def test_fp32_and_threads_options(checkpoints, tmp_path, capsys):
+    """``--fp32`` turns bf16 off (same result up to bf16 rounding); ``--threads`` sets torch's threads."""
+    import numpy as np
+    import torch
+
+    views = list(map(str, _views("02958343")[:2]))
+    before = torch.get_num_threads()
+    try:
+        assert main(["--threads", "1", "reconstruct", *views, "--model", str(checkpoints["uncalibrated"]), "--out", str(tmp_path / "a"), "--fp32", "--no-preview", "--formats", "ply"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    assert main(["reconstruct", *views, "--model", str(checkpoints["uncalibrated"]), "--out", str(tmp_path / "b"), "--no-preview", "--formats", "ply"]) == 0
+    a, b = (np.load(tmp_path / d / "reconstruction.npz")["probabilities"].astype(np.float32) for d in "ab")
+    assert np.abs(a - b).max() < 0.05
+    from p2v.models.inference import bf16_supported
+
+    if bf16_supported(torch.device("cpu")):
+        assert not np.array_equal(a, b)  # bf16 did run by default
+    capsys.readouterr()
+    assert main(["--threads", "0", "reconstruct", *views, "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--threads" in err
+
+
 def test_reconstruct_with_known_cameras_uses_calibrated_route(checkpoints, tmp_path):
     """cameras.json in the project's convention, written from the example's R2N2 metadata."""
     from calib.cameras import r2n2_cameras

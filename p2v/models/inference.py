@@ -235,7 +235,8 @@ def pool_before_relu(model: nn.Module) -> int:
     (Identity layers in between, e.g. folded BatchNorms, are skipped over) before the ReLU.
 
     Exact: ReLU is monotone, so it commutes with taking a maximum (max pooling pads with
-    -inf, which never wins a window). In place; returns the number of swaps.
+    -inf, which never wins a window). The modules swap places; the child names stay where
+    they were (so ``relu`` may hold the pooling). In place; returns the number of swaps.
     """
     swaps = 0
     for module in list(model.modules()):
