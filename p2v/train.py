@@ -147,6 +147,9 @@ def _sample_seed(epoch_seed: int, index: int, stream: int = 0) -> int:
 
 
 def _worker_init(_: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # one thread per worker, as torch does there: the cores belong to the training step
     s = torch.initial_seed() % 2**32
     np.random.seed(s)
     random.seed(s)
