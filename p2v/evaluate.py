@@ -74,7 +74,7 @@ def evaluate(model: nn.Module, route, dataset, cfg: EvalConfig, device: torch.de
     from p2v.train import to_device
 
     device = torch.device(device)
-    model = inference_model(model, device, cfg.bf16) if cfg.fast else model.eval().to(device)
+    model = inference_model(model, device, cfg.bf16, cfg.fast)
     loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers, collate_fn=collate)
     from p2v.synth import CATEGORIES
 

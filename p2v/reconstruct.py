@@ -32,23 +32,15 @@ class Reconstruction:
     info: dict[str, Any] = field(default_factory=dict)
 
 
-def _runnable(model: nn.Module, device: torch.device, bf16: bool, fast: bool) -> nn.Module:
-    from p2v.models.inference import inference_model
-
-    if fast:
-        return inference_model(model, device, bf16)
-    return model.eval().to(device)
-
-
 @torch.inference_mode()
 def reconstruct_uncalibrated(
     model: nn.Module, images: torch.Tensor, chunk: int = 16, device: str | torch.device = "cpu", bf16: bool = True, fast: bool = True
 ) -> Reconstruction:
     """``images`` (V, 3, 224, 224) preprocessed views of one object → occupancy probabilities."""
-    from p2v.models.inference import inference_autocast
+    from p2v.models.inference import inference_autocast, inference_model
 
     device = torch.device(device)
-    net = _runnable(model, device, bf16, fast)
+    net = inference_model(model, device, bf16, fast)
     coarse, context = [], []
     with inference_autocast(net, device):
         for s in range(0, images.shape[0], chunk):
@@ -73,10 +65,10 @@ def reconstruct_calibrated(
     fast: bool = True,
 ) -> Reconstruction:
     """``images`` (V, 3, H, W) with ``cameras`` (batch V, matching the images) in the grid frame."""
-    from p2v.models.inference import inference_autocast
+    from p2v.models.inference import inference_autocast, inference_model
 
     device = torch.device(device)
-    net = _runnable(model, device, bf16, fast)
+    net = inference_model(model, device, bf16, fast)
     placement = placement or DEFAULT_GRID.with_resolution(net.config.resolution)
     with inference_autocast(net, device):
         out = net(

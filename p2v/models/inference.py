@@ -326,16 +326,19 @@ def is_prepared(model: nn.Module) -> bool:
     return getattr(model, PREPARED, None) is not None
 
 
-def inference_model(model: nn.Module, device: str | torch.device = "cpu", bf16: bool = True) -> nn.Module:
+def inference_model(model: nn.Module, device: str | torch.device = "cpu", bf16: bool = True, fast: bool = True) -> nn.Module:
     """The fast inference form of ``model`` on ``device``.
 
     A prepared copy (:func:`prepare_for_inference`, bf16 when ``bf16`` and the device
     supports it); the original stays as it was. A model that is already prepared is moved to
-    ``device`` and returned as it is. Run it under :func:`inference_autocast`.
+    ``device`` and returned as it is. ``fast=False``: ``model`` itself in eval mode on
+    ``device``, unchanged (float32). Run the result under :func:`inference_autocast`.
     """
     device = torch.device(device)
     if is_prepared(model):
         return model.to(device)
+    if not fast:
+        return model.eval().to(device)
     was_training = model.training
     fast = copy.deepcopy(model.eval()).to(device)
     model.train(was_training)
