@@ -32,6 +32,7 @@ import platform
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -328,6 +329,48 @@ def eval_guard(data: str, route_name: str, model_stem: str | None, views: list[i
     return out
 
 
+PAPER_GTX1080TI_MS = {1: 9.93, 2: 13.55, 4: 23.72, 8: 39.02}  # Pix2Vox++/F 32³, the paper's table
+
+
+def plot_latency(results: dict[str, Any], path: Path) -> Path:
+    """Median latency against views: one colour per row, reference dashed, fast solid,
+    compiled dotted, and the paper's GPU figure for Pix2Vox++/F 32³; log-log axes."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from p2v.io import atomic_path
+
+    fig = Figure(figsize=(8.0, 4.6), dpi=150)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    styles = {"reference": ("--", "o"), "fast": ("-", "s"), "compiled": (":", "^")}
+    views: set[int] = set()
+    for k, (name, row) in enumerate(results["configs"].items()):
+        colour = f"C{k}"
+        for kind, (ls, marker) in styles.items():
+            pts = sorted((int(v), e[kind]["median_ms"]) for v, e in row.items() if v.isdigit() and kind in e)
+            if pts:
+                views.update(v for v, _ in pts)
+                ax.plot(*zip(*pts), linestyle=ls, marker=marker, color=colour, markersize=4, label=f"{name} {kind}")
+    if "F32" in results["configs"]:
+        pts = sorted(PAPER_GTX1080TI_MS.items())
+        ax.plot(*zip(*pts), linestyle="-", marker="*", color="black", linewidth=0.8, label="F32, paper (GTX 1080 Ti)")
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ticks = sorted(views)
+    ax.set_xticks(ticks, [str(t) for t in ticks])
+    ax.minorticks_off()
+    ax.set_xlabel("number of views")
+    ax.set_ylabel("median ms per object")
+    ax.set_title(f"Inference latency, {results['threads']} thread(s), {results['clock']} clock")
+    ax.grid(True, alpha=0.35)
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=7, frameon=False)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return path
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -403,7 +446,8 @@ def main() -> None:
     results["load_end"] = load()
     with open(args.out, "w") as fh:
         json.dump(results, fh, indent=2)
-    print(f"wrote {args.out}")
+    plot = plot_latency(results, Path(args.out).with_suffix(".png"))
+    print(f"wrote {args.out}, {plot}")
 
 
 if __name__ == "__main__":
