@@ -652,17 +652,9 @@ def train(cfg: TrainConfig, device: str | torch.device | None = None, progress: 
     model_config = route.model_config(model)
 
     max_views = max(s.max_views for s in cfg.stages)
-    # One training set per view count a stage draws (the single-view stage decodes one image
-    # per sample, not max_views); the hash does not depend on the view count.
-    train_sets: dict[int, Any] = {}
-
-    def train_set_for(n_views: int):
-        if n_views not in train_sets:
-            train_sets.clear()  # one at a time: its image cache is the memory that matters
-            train_sets[n_views] = make_dataset(cfg, "train", n_views, train=True, augment=cfg.augment)
-        return train_sets[n_views]
-
-    train_set = train_set_for(cfg.stages[0].max_views)
+    # Each stage loads as many views per sample as it draws (the single-view stage decodes one
+    # image, not max_views); the set is rebuilt when that changes. Its hash does not depend on it.
+    train_set = make_dataset(cfg, "train", cfg.stages[0].max_views, train=True, augment=cfg.augment)
     val_views_all = cfg.val_views or max_views
     try:
         val_set = make_dataset(cfg, "val", val_views_all, train=False)
@@ -746,7 +738,8 @@ def train(cfg: TrainConfig, device: str | torch.device | None = None, progress: 
             opt.load_state_dict(opt_state)
             sched.load_state_dict(sched_state)
         first = start_epoch if si == start_stage else 0
-        train_set = train_set_for(stage.max_views)
+        if train_set.n_views != stage.max_views:
+            train_set = make_dataset(cfg, "train", stage.max_views, train=True, augment=cfg.augment)
         for epoch in range(first, stage.epochs):
             seed_everything(_epoch_seed(cfg.seed, global_epoch, ranks.rank))  # what is not tied to a sample
             shared_seed = _epoch_seed(cfg.seed, global_epoch)  # data order, samples, views: alike on all ranks

@@ -36,14 +36,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from benchlib import CLOCKS, load, set_threads_and_clock
 from torch import Tensor, nn
 
 LARGE = ("A32", "F128")
-
-
-def load() -> list[float]:
-    """1/5/15-minute load averages."""
-    return [round(x, 2) for x in os.getloadavg()]
 
 
 def summary(ts: list[float]) -> dict[str, Any]:
@@ -56,7 +52,6 @@ def sync() -> None:
         torch.cuda.synchronize()
 
 
-CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "thread": time.thread_time}
 CLOCK = CLOCKS["wall"]
 
 
@@ -112,13 +107,6 @@ def naive_lsm_forward(
     return torch.sigmoid(model.unet3d(fused))
 
 
-def compile_model(model: nn.Module, mode: str | None) -> nn.Module:
-    """:func:`p2v.models.inference.compile_for_inference` (inductor, weight freezing)."""
-    from p2v.models.inference import compile_for_inference
-
-    return compile_for_inference(model, mode)
-
-
 # ----------------------------------------------------------------------------- rows
 
 
@@ -155,7 +143,7 @@ def bench_row(
     """Reference vs fast (vs compiled) of one configuration at every view count."""
     from lsm_fusion import LSMConfig, LSMFusionNet
     from p2v.models import build_model
-    from p2v.models.inference import prepare_for_inference
+    from p2v.models.inference import compile_for_inference, prepare_for_inference
 
     entry: dict[str, Any] = {"load_before": load()}
     lsm = name.startswith("LSM")
@@ -170,7 +158,7 @@ def bench_row(
     t0 = time.perf_counter()
     fast = prepare_for_inference(copy.deepcopy(model), bf16=use_bf16)
     entry["prepare_seconds"] = time.perf_counter() - t0
-    compiled = compile_model(fast, compile_mode) if do_compile else None
+    compiled = compile_for_inference(fast, compile_mode) if do_compile else None
     autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)  # noqa: E731
     for v in views:
         inputs = lsm_inputs(v, device) if lsm else (torch.randn(1, v, 3, 224, 224, device=device),)
@@ -258,12 +246,12 @@ def accuracy_guard(
     from p2v.data.augment import Preprocess
     from p2v.data.r2n2 import R2N2Dataset
     from p2v.metrics import iou
-    from p2v.models.inference import prepare_for_inference
+    from p2v.models.inference import compile_for_inference, prepare_for_inference
 
     stem = resolve_model(model_stem, "uncalibrated")
     model, meta = load_checkpoint(stem, map_location=device)
     fast = prepare_for_inference(copy.deepcopy(model), bf16=use_bf16)
-    compiled = compile_model(fast, compile_mode) if do_compile else None
+    compiled = compile_for_inference(fast, compile_mode) if do_compile else None
     res = model.config.resolution
     out: dict[str, Any] = {"model": str(stem), "model_config": meta.get("model_config"), "split": "test", "threshold": 0.3}
     for v in views:
@@ -404,11 +392,7 @@ def main() -> None:
     from p2v.train import bf16_supported
 
     global CLOCK
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if args.clock == "thread" and torch.get_num_threads() != 1:
-        ap.error("--clock thread measures one thread's CPU time: use it with --threads 1")
-    CLOCK = CLOCKS[args.clock]
+    CLOCK = set_threads_and_clock(ap, args.threads, args.clock)
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     use_bf16 = bf16_supported(dev)
     results: dict[str, Any] = {

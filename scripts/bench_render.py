@@ -23,15 +23,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchlib import load  # noqa: E402
+
 
 def cpu_seconds() -> float:
     own = resource.getrusage(resource.RUSAGE_SELF)
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
-
-
-def load_average() -> list[float]:
-    return [round(x, 2) for x in os.getloadavg()]
 
 
 def sizes_by_kind(root: Path) -> dict[str, int]:
@@ -50,7 +48,7 @@ def bench(config, workers: int) -> dict:
 
     tmp = Path(tempfile.mkdtemp(prefix="p2v-bench-"))
     try:
-        load_before = load_average()
+        load_before = load()
         c0, t0 = cpu_seconds(), time.perf_counter()
         stats = render_dataset(tmp, config, workers=workers, progress=False)
         wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
@@ -70,7 +68,7 @@ def bench(config, workers: int) -> dict:
         "bytes_per_object": int(sum(kinds.values()) / n),
         "bytes_per_object_by_kind": {k: int(v / n) for k, v in kinds.items()},
         "load_average_before": load_before,
-        "load_average_after": load_average(),
+        "load_average_after": load(),
     }
 
 

@@ -48,17 +48,12 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from benchlib import CLOCKS, load, set_threads_and_clock
 from torch import Tensor, nn
 
 PAPER_MEMORY_MB = {"F": 2227, "A": 3997}
-CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "thread": time.thread_time}
 CLOCK = CLOCKS["wall"]
 MULTI_VIEW_CYCLE = (1, 2, 3, 4, 5)
-
-
-def load() -> list[float]:
-    """1/5/15-minute load averages."""
-    return [round(x, 2) for x in os.getloadavg()]
 
 
 def rss_mb() -> float:
@@ -448,11 +443,7 @@ def main() -> None:
     args = ap.parse_args()
 
     global CLOCK
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if args.clock == "thread" and torch.get_num_threads() != 1:
-        ap.error("--clock thread measures one thread's CPU time: use it with --threads 1")
-    CLOCK = CLOCKS[args.clock]
+    CLOCK = set_threads_and_clock(ap, args.threads, args.clock)
     if args.rss_child:
         mv, res, how = args.rss_child
         print(json.dumps(rss_child(mv, int(res), how)))
