@@ -121,3 +121,21 @@ def summary_table(summary: dict[str, Any], threshold: float = 0.3) -> tuple[list
         f = r["mean_over_samples"].get("fscore@1%")
         rows.append([str(n), f"{r['mean_over_samples'][f'iou@{threshold:g}']:.4f}", f"{r['mean_over_categories'][f'iou@{threshold:g}']:.4f}", "–" if f is None else f"{f:.4f}"])
     return headers, rows
+
+
+def per_category_table(summary: dict[str, Any], threshold: float = 0.3) -> tuple[list[str], list[list[str]]]:
+    """Rows of the per-category table: IoU@t at each view count, and the category-mean floor if present."""
+    key = f"iou@{threshold:g}"
+    counts = summary["view_counts"]
+    floor = summary.get("baseline", {}).get("category-mean")
+    headers = ["category", "n"] + [f"{n} view{'s' if n > 1 else ''}" for n in counts] + (["floor"] if floor else [])
+    first = summary["results"][str(counts[0])]["per_category"]
+    rows = []
+    for tax, entry in first.items():
+        row = [f"{entry['name']} ({tax})", str(entry["n"])]
+        row += [f"{summary['results'][str(n)]['per_category'][tax][key]:.4f}" for n in counts]
+        if floor:
+            f = floor["per_category"].get(tax)
+            row.append("–" if f is None else f"{f['iou@0.3']:.4f}")
+        rows.append(row)
+    return headers, rows

@@ -46,8 +46,13 @@ class UncalibratedRoute:
         return model.config.to_dict()
 
     def forward(self, model: nn.Module, batch: dict[str, Any], views: int, with_loss: bool = False) -> RouteOutput:
-        images = batch["images"][:, :views]
-        out = model(images)
+        if "context" in batch:  # a stage-2 cache batch (p2v.stage2_cache): the decoder's outputs, not images
+            context = batch["context"][:, :views].flatten(0, 1).contiguous(memory_format=torch.channels_last_3d)
+            from p2v.train.distributed import unwrap
+
+            out = unwrap(model).fuse_and_refine(context[:, -1:], context, views)
+        else:
+            out = model(batch["images"][:, :views])
         loss = None
         if with_loss:
             gt = batch["voxels"]

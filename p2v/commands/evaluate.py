@@ -21,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-objects-per-category", type=int)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--no-baseline", action="store_true", help="skip the category-mean floor (mean training grid per category, threshold chosen on val)")
     p.add_argument("--fp32", action="store_true", help="float32 throughout (default: bf16 weights and autocast where the CPU or GPU supports bf16)")
     p.add_argument("--out", required=True, help="folder for eval.json, eval.md, iou_vs_views.png")
     p.set_defaults(func=run)
@@ -34,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from p2v.data.binvox import read_binvox
     from p2v.data.r2n2 import R2N2Dataset
     from p2v.errors import P2VError
-    from p2v.evaluate import EvalConfig, evaluate, summary_table
+    from p2v.evaluate import EvalConfig, evaluate, per_category_table, summary_table
     from p2v.io import write_json, write_text
     from p2v.plots import markdown_table, plot_iou_vs_views
     from p2v.routes import get_route
@@ -71,13 +72,29 @@ def run(args: argparse.Namespace) -> int:
     cfg = EvalConfig(view_counts=tuple(args.views), thresholds=tuple(args.thresholds), fscore=not args.no_fscore, hires=args.hires, batch_size=args.batch_size, workers=args.workers, bf16=not args.fp32)
     summary = evaluate(model, route, dataset, cfg, gt_hires=gt_hires)
     summary.update(model=str(stem), route=route.name, model_config=meta["model_config"], data=str(args.data), subset=args.subset)
+    floor = None
+    if not args.no_baseline and not args.hires:
+        from p2v.baseline import CategoryMeanBaseline
+
+        categories = args.categories.split(",") if args.categories else None
+        floor = CategoryMeanBaseline.fit(args.data, args.split_file, resolution, categories).score(
+            args.data, args.subset, args.split_file, categories, args.max_objects_per_category
+        )
+        summary["baseline"] = {"category-mean": floor}
     out = Path(args.out)
     write_json(out / "eval.json", summary)
     headers, rows = summary_table(summary)
+    if floor is not None:
+        rows.append(["category-mean floor (any views)", f"{floor['mean_over_samples']['iou@0.3']:.4f}", f"{floor['mean_over_categories']['iou@0.3']:.4f}", "–"])
     table = markdown_table(rows, headers)
-    write_text(out / "eval.md", f"# Evaluation of {stem.name} ({route.name}) on {args.data} [{args.subset}]\n\n{table}\n")
+    cat_headers, cat_rows = per_category_table(summary)
+    per_cat = markdown_table(cat_rows, cat_headers)
+    write_text(out / "eval.md", f"# Evaluation of {stem.name} ({route.name}) on {args.data} [{args.subset}]\n\n{table}\n\n## IoU@0.3 per category\n\n{per_cat}\n")
     ious = {n: summary["results"][str(n)]["mean_over_samples"]["iou@0.3"] for n in summary["view_counts"]}
-    plot_iou_vs_views({f"{stem.name} ({route.name})": ious}, out / "iou_vs_views.png", title=f"IoU@0.3 against views — {args.subset} split")
+    series = {f"{stem.name} ({route.name})": ious}
+    if floor is not None:
+        series["category-mean floor"] = {n: floor["mean_over_samples"]["iou@0.3"] for n in summary["view_counts"]}
+    plot_iou_vs_views(series, out / "iou_vs_views.png", title=f"IoU@0.3 against views — {args.subset} split")
     print(table)
     print(f"wrote {out / 'eval.json'}, {out / 'eval.md'}, {out / 'iou_vs_views.png'}")
     return 0

@@ -27,6 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--freeze", action=argparse.BooleanOptionalAction, default=True, help="freeze encoder/decoder in stage 2 (the author's prescription)")
     p.add_argument("--batch-size", type=int, default=32, help="global batch: under torchrun split evenly across the processes (a multiple of their number)")
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--schedule", choices=["milestone", "plateau"], default="milestone", help="lr halved at 60%% of each stage (the paper's shape), or at plateaus of the val IoU; a stage then ends at its plateau (epochs are a cap)")
+    p.add_argument("--patience", type=int, default=4, help="plateau schedule: epochs without a better val IoU before lr is halved")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast where the CPU/GPU supports it (default on: 2.4x fp32 training on AVX-512/AMX CPUs, same IoU; --no-bf16 for fp32)")
@@ -74,7 +76,7 @@ def config_from_args(args: argparse.Namespace):
         split_file=args.split_file,
         categories=args.categories.split(",") if args.categories else None,
         resolution=args.resolution,
-        stages=default_stages(args.route, args.stage1_epochs, args.stage2_epochs, args.max_views, args.freeze, args.lr),
+        stages=default_stages(args.route, args.stage1_epochs, args.stage2_epochs, args.max_views, args.freeze, args.lr, args.schedule, args.patience),
         batch_size=args.batch_size,
         workers=args.workers,
         seed=args.seed,
