@@ -354,7 +354,7 @@ def test_r2n2_layout_and_split_follow_the_official_format(r2n2_set):
     split = json.loads((r2n2_set / "split.json").read_text())
     assert [e["taxonomy_id"] for e in split] == list(SYNSETS)
     for e in split:
-        assert set(e) == {"taxonomy_id", "taxonomy_name", "baseline", "train", "val", "test"}
+        assert set(e) == {"taxonomy_id", "taxonomy_name", "train", "val", "test"}  # no "baseline": the official test loop would index it
         ids = e["train"] + e["val"] + e["test"]
         assert len(ids) == 1 and all(len(i) == 32 and int(i, 16) >= 0 for i in ids)
         for model in ids:

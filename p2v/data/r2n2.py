@@ -53,7 +53,9 @@ def read_split(path: str | os.PathLike) -> list[dict]:
     """Read a split file: a JSON list of ``{taxonomy_id, taxonomy_name, train, val, test}``.
 
     Returns the entries with ``taxonomy_id`` (str), ``taxonomy_name`` (str, the id if absent)
-    and each of ``train``/``val``/``test`` as a list of str (empty if absent).
+    and each of ``train``/``val``/``test`` as a list of str (empty if absent), plus
+    ``baseline`` (``{"1-view": float, …}``) where the file has one (the official file does;
+    ``p2v render`` writes none, and older versions wrote ``{}``: both are accepted).
 
     Raises:
         P2VError: unreadable JSON (with its line), wrong structure (with the entry's index),
@@ -86,8 +88,18 @@ def read_split(path: str | os.PathLike) -> list[dict]:
             for m in ids:
                 _check_id(m, f"split entry {i} ({tid}) '{split}': model id", path)
             item[split] = list(ids)
+        if "baseline" in entry:
+            item["baseline"] = _read_baseline(entry["baseline"], f"split entry {i} ({tid})", path)
         out.append(item)
     return out
+
+
+def _read_baseline(value: Any, where: str, path: Path) -> dict[str, float]:
+    """The optional ``baseline`` of a split entry: ``{"1-view": IoU, …}`` as the official ShapeNet.json
+    has it, or ``{}`` (written by earlier versions of ``p2v render``); kept for reference, unused."""
+    if not isinstance(value, dict) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value.values()):
+        raise P2VError(f"{where}: 'baseline' must map names such as '1-view' to numbers", path)
+    return {str(k): float(v) for k, v in value.items()}
 
 
 def _check_id(value: str, what: str, path: Path) -> None:

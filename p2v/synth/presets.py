@@ -148,7 +148,12 @@ def shard_tasks(tasks: list[ObjectTask], shard: tuple[int, int]) -> list[ObjectT
 
 
 def split_json(config: RenderConfig, tasks: list[ObjectTask]) -> list[dict]:
-    """The official split format: per category train/val/test model ids (70/10/20 by object)."""
+    """The official split format: per category train/val/test model ids (70/10/20 by object).
+
+    No ``baseline`` key: the official ShapeNet.json has ``1-view`` … ``5-view`` numbers there,
+    and the official test loop prints ``baseline['%d-view' % n]`` whenever the key exists
+    (an empty dict would raise KeyError there).
+    """
     out = []
     for synset in dict.fromkeys(t.synset for t in tasks):
         ids = [t.model_id for t in tasks if t.synset == synset]
@@ -162,7 +167,6 @@ def split_json(config: RenderConfig, tasks: list[ObjectTask]) -> list[dict]:
             {
                 "taxonomy_id": synset,
                 "taxonomy_name": OFFICIAL_NAMES.get(synset, SYNSET_NAMES[synset]),
-                "baseline": {},
                 "train": sorted(chosen[:n_train]),
                 "val": sorted(chosen[n_train : n_train + n_val]),
                 "test": sorted(chosen[n_train + n_val :]),

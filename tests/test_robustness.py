@@ -1,0 +1,97 @@
+"""What a user meets at the edges: ``python -m p2v``, split files the official code reads,
+COLMAP's log, broken files in a data root (worker errors, ``--on-bad-sample``, ``p2v check``),
+a checkpoint write that fails."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from p2v.errors import P2VError
+
+REPO = Path(__file__).resolve().parent.parent
+SAMPLE = REPO / "p2v" / "examples" / "sample"
+
+
+@pytest.fixture
+def data_root(tmp_path) -> Path:
+    """The bundled sample (3 objects of 3 categories, 24 views) with every object in every split."""
+    root = tmp_path / "data"
+    shutil.copytree(SAMPLE, root)
+    split = json.loads((root / "split.json").read_text())
+    for e in split:
+        ids = e["train"] + e["val"] + e["test"]
+        e.update(train=ids, val=ids, test=ids)
+    (root / "split.json").write_text(json.dumps(split))
+    return root
+
+
+def _models(root: Path) -> list[tuple[str, str]]:
+    return sorted((p.parent.name, p.name) for p in (root / "ShapeNetVox32").glob("*/*"))
+
+
+def _corrupt_png(root: Path, view: int = 0, which: int = 0) -> Path:
+    tax, model = _models(root)[which]
+    png = root / "ShapeNetRendering" / tax / model / "rendering" / f"{view:02d}.png"
+    png.write_bytes(png.read_bytes()[:100])  # a truncated download
+    return png
+
+
+# ---------------------------------------------------------------- entry point
+
+
+def test_python_dash_m_p2v_runs_the_cli():
+    out = subprocess.run([sys.executable, "-m", "p2v", "--help"], capture_output=True, text=True, cwd=REPO, timeout=120, check=False)
+    assert out.returncode == 0, out.stderr
+    assert "usage: p2v" in out.stdout and "train" in out.stdout
+
+
+# ---------------------------------------------------------------- split file
+
+
+def _official_test_loop_report(split_path: Path, n_views: int) -> list[str]:
+    """The lines of hzxie/Pix2Vox core/test.py that read the split file (41 and 179-183)."""
+    with open(split_path, encoding="utf-8") as file:
+        taxonomies = json.loads(file.read())
+    taxonomies = {t["taxonomy_id"]: t for t in taxonomies}
+    lines = []
+    for taxonomy_id in taxonomies:
+        line = "%s" % taxonomies[taxonomy_id]["taxonomy_name"].ljust(8)  # noqa: UP031 (the official code, verbatim)
+        if "baseline" in taxonomies[taxonomy_id]:
+            line += "%.4f" % taxonomies[taxonomy_id]["baseline"]["%d-view" % n_views]  # noqa: UP031
+        lines.append(line)
+    return lines
+
+
+def test_rendered_split_reads_in_the_official_test_loop(tmp_path):
+    from p2v.data.r2n2 import read_split
+    from p2v.synth.presets import RenderConfig, object_tasks, write_index
+
+    config = RenderConfig(synsets=("02691156", "03001627"), objects_per_category=10)
+    write_index(tmp_path, config, object_tasks(config))
+    for n in range(1, 6):
+        assert len(_official_test_loop_report(tmp_path / "split.json", n)) == 2
+    entries = read_split(tmp_path / "split.json")
+    assert [len(e["train"]) + len(e["val"]) + len(e["test"]) for e in entries] == [10, 10] and "baseline" not in entries[0]
+
+
+def test_split_reader_takes_both_kinds_of_baseline(tmp_path):
+    from p2v.data.r2n2 import read_split
+
+    official = {"taxonomy_id": "02691156", "taxonomy_name": "aeroplane", "baseline": {f"{n}-view": 0.5 + n / 100 for n in range(1, 6)}, "train": ["a"], "val": [], "test": ["b"]}
+    older = {"taxonomy_id": "03001627", "taxonomy_name": "chair", "baseline": {}, "train": ["c"], "val": [], "test": []}
+    none = {"taxonomy_id": "02958343", "taxonomy_name": "car", "train": ["d"], "val": [], "test": []}
+    path = tmp_path / "ShapeNet.json"
+    path.write_text(json.dumps([official, none]))
+    assert _official_test_loop_report(path, 3)[0].endswith("0.5300")
+    path.write_text(json.dumps([official, older, none]))  # {} (older p2v render): the official loop cannot, we can
+    entries = read_split(path)
+    assert entries[0]["baseline"]["5-view"] == pytest.approx(0.55) and entries[1]["baseline"] == {} and "baseline" not in entries[2]
+    path.write_text(json.dumps([{**official, "baseline": {"1-view": "high"}}]))
+    with pytest.raises(P2VError, match=r"ShapeNet\.json: split entry 0 .*baseline"):
+        read_split(path)
