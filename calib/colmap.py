@@ -48,6 +48,28 @@ from p2v.io import write_json
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
+_COLMAP_LOG = {"verbose": False}
+
+
+def set_colmap_log(verbose: bool) -> None:
+    """Process-wide default of COLMAP's own log for :func:`estimate_poses` (``p2v --verbose``)."""
+    _COLMAP_LOG["verbose"] = bool(verbose)
+
+
+def configure_colmap_log(verbose: bool) -> None:
+    """Set pycolmap's (glog's) logging: everything to stderr, or nothing below FATAL.
+
+    Quiet is the default because COLMAP logs expected outcomes of the mapper's trials as
+    errors (``sfm.cc: Failed to create any sparse model`` when one seed leads nowhere); what
+    registered and what did not is the project's own summary (``report.json``, the command's
+    output). ``minloglevel`` 3 also keeps glog from writing its log files.
+    """
+    import pycolmap
+
+    pycolmap.logging.logtostderr = bool(verbose)
+    pycolmap.logging.minloglevel = 0 if verbose else 3  # glog levels: 0 INFO, 1 WARNING, 2 ERROR, 3 FATAL
+
+
 class PoseEstimationError(P2VError):
     """SfM could not register enough views; ``report`` holds the counts that say why."""
 
@@ -96,7 +118,8 @@ class ColmapOptions:
             ``report["check"]["rejected"]``).
         num_threads: −1 for all cores. seed: COLMAP's random seed (for repeatable runs).
         keep_database: also write COLMAP's ``database.db`` into the output folder.
-        verbose: let COLMAP log to stderr.
+        verbose: let COLMAP log to stderr; None (default): the process-wide setting of
+            :func:`set_colmap_log` (``p2v --verbose``), quiet unless turned on.
     """
 
     camera_model: str = "SIMPLE_RADIAL"
@@ -134,7 +157,7 @@ class ColmapOptions:
     num_threads: int = -1
     seed: int = 0
     keep_database: bool = False
-    verbose: bool = False
+    verbose: bool | None = None
 
 
 @dataclass
@@ -647,8 +670,7 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
         raise P2VError(f"unsupported camera model {options.camera_model!r} (use SIMPLE_PINHOLE or SIMPLE_RADIAL)")
     t0 = time.perf_counter()
     times: dict[str, float] = {}
-    if not options.verbose:
-        pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING chatter is not for users
+    configure_colmap_log(_COLMAP_LOG["verbose"] if options.verbose is None else options.verbose)
     pycolmap.set_random_seed(options.seed)
     parent = Path(out_dir).parent if out_dir is not None else None
     if parent is not None:

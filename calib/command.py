@@ -22,7 +22,7 @@ def register(subparsers) -> None:
     p.add_argument("--reference", metavar="CAMERAS_JSON", help="reference cameras (matched by image name): print and write rotation and centre errors after a Sim(3) alignment")
     p.add_argument("--max-features", type=int, default=None, help="SIFT features per image (default: ColmapOptions', 8192)")
     p.add_argument("--seed", type=int, default=0, help="COLMAP random seed (default: %(default)s)")
-    p.add_argument("--verbose", action="store_true", help="show COLMAP's log")
+    p.add_argument("--verbose", action="store_true", help="show COLMAP's log (as p2v --verbose does)")
     p.set_defaults(func=run)
 
 
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     from p2v.io import write_json
 
     images = collect_images(args.images)
-    options = ColmapOptions(camera_model=args.camera_model, use_masks=not args.no_masks, seed=args.seed, verbose=args.verbose)
+    options = ColmapOptions(camera_model=args.camera_model, use_masks=not args.no_masks, seed=args.seed, verbose=args.verbose or None)
     if args.max_features is not None:
         if args.max_features < 1:
             raise P2VError(f"--max-features must be at least 1, got {args.max_features}")

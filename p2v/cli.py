@@ -28,6 +28,7 @@ COMMANDS = [
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="p2v", description="3D object reconstruction from one or more images (Pix2Vox++ and LSM-Ctx-Fusion).")
     parser.add_argument("--debug", action="store_true", help="show the full traceback on errors")
+    parser.add_argument("-v", "--verbose", dest="log_verbose", action="store_true", help="show the log of the libraries underneath (COLMAP's), quiet by default")
     parser.add_argument(
         "--threads", type=int, metavar="N", help="torch threads for the network (default: torch's, one per physical core; data loader workers use one each)"
     )
@@ -52,6 +53,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from p2v.errors import P2VError
 
+    if args.log_verbose:
+        from calib.colmap import set_colmap_log
+
+        set_colmap_log(True)
     if args.threads is not None:
         if args.threads < 1:
             print(f"p2v: error: --threads must be at least 1, got {args.threads}", file=sys.stderr)

@@ -95,3 +95,18 @@ def test_split_reader_takes_both_kinds_of_baseline(tmp_path):
     path.write_text(json.dumps([{**official, "baseline": {"1-view": "high"}}]))
     with pytest.raises(P2VError, match=r"ShapeNet\.json: split entry 0 .*baseline"):
         read_split(path)
+
+
+# ---------------------------------------------------------------- COLMAP's log
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_colmap_log_is_quiet_unless_verbose(tmp_path, verbose):
+    pytest.importorskip("pycolmap")
+    views = sorted((SAMPLE / "ShapeNetRendering" / "03001627").glob("*/rendering/*.png"))[:4]  # 137 px: too small to register
+    cmd = [sys.executable, "-m", "p2v", *(["-v"] if verbose else []), "poses", *map(str, views), "--out", str(tmp_path / "poses")]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=300, check=False)
+    colmap_lines = [line for line in out.stderr.splitlines() if line[:1] in "IWE" and line[1:9].isdigit()]  # glog's "E20261216 13:39:27 ..."
+    assert out.returncode == 2
+    assert out.stderr.splitlines()[-1].startswith("p2v poses: error: structure from motion registered 0 of 4 views")
+    assert bool(colmap_lines) == verbose, out.stderr[:2000]
