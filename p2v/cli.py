@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from p2v.errors import P2VError
+    from p2v.errors import P2VError, user_message
 
     if args.log_verbose:
         from calib.colmap import set_colmap_log
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     except P2VError as e:
         if args.debug:
             raise
-        print(f"p2v {args.command}: error: {e}", file=sys.stderr)
+        print(f"p2v {args.command}: error: {user_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"p2v {args.command}: interrupted", file=sys.stderr)
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, RuntimeError) as e:
         if args.debug:
             raise
-        print(f"p2v {args.command}: error: {e} (run with --debug for the traceback)", file=sys.stderr)
+        print(f"p2v {args.command}: error: {user_message(e)} (run with --debug for the traceback)", file=sys.stderr)
         return 1
     return int(result or 0)
 

@@ -17,3 +17,19 @@ class P2VError(Exception):
     def __init__(self, message: str, path: str | os.PathLike | None = None):
         self.path = None if path is None else os.fspath(path)
         super().__init__(f"{self.path}: {message}" if self.path else message)
+
+
+def user_message(error: BaseException) -> str:
+    """The one line to show a user for ``error``.
+
+    An exception raised in a DataLoader worker reaches the main process re-raised by torch
+    with the worker's whole traceback as its message ("Caught P2VError in DataLoader worker
+    process 0. Original Traceback ... p2v.errors.P2VError: FILE: problem"); the message is
+    then its last line, less the exception's type.
+    """
+    text = str(error)
+    if text.startswith("Caught ") and "\nOriginal Traceback" in text:
+        last = text.rstrip().splitlines()[-1]
+        kind, sep, rest = last.partition(": ")
+        text = rest if sep and " " not in kind else last
+    return text

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from p2v.cli import main
 from p2v.errors import P2VError
 
 REPO = Path(__file__).resolve().parent.parent
@@ -110,3 +111,20 @@ def test_colmap_log_is_quiet_unless_verbose(tmp_path, verbose):
     assert out.returncode == 2
     assert out.stderr.splitlines()[-1].startswith("p2v poses: error: structure from motion registered 0 of 4 views")
     assert bool(colmap_lines) == verbose, out.stderr[:2000]
+
+
+# ---------------------------------------------------------------- data-set faults
+
+
+def _eval_args(root: Path, out: Path, *extra: str) -> list[str]:
+    return ["eval", "--route", "uncalibrated", "--data", str(root), "--out", str(out), "--views", "1", "--no-fscore", "--no-baseline", "--batch-size", "1", *extra]
+
+
+def test_error_in_a_dataloader_worker_is_one_line_naming_the_file(data_root, tmp_path, capsys):
+    png = _corrupt_png(data_root)
+    assert main(_eval_args(data_root, tmp_path / "eval", "--workers", "1")) == 2
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if line.startswith("p2v eval: error:")]
+    assert len(errors) == 1 and str(png) in errors[0] and "Traceback" not in err and "worker" not in errors[0]
+    with pytest.raises(P2VError, match="DataLoader worker"):  # --debug: the whole story
+        main(["--debug", *_eval_args(data_root, tmp_path / "eval", "--workers", "1")])
