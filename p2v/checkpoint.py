@@ -47,7 +47,9 @@ def _paths(stem: str | os.PathLike) -> tuple[Path, Path]:
 def save_checkpoint(stem: str | os.PathLike, model: nn.Module, meta: dict[str, Any], dtype: torch.dtype | None = None) -> Path:
     """Write ``stem.safetensors`` and ``stem.json`` atomically; returns the weights path.
 
-    ``dtype`` (e.g. ``torch.float16``) converts floating-point tensors for shipping.
+    ``dtype`` (e.g. ``torch.float16``) converts floating-point tensors for shipping. Both
+    files are written in full to temporary names before either replaces its old version, so
+    a write that fails (a full disk) leaves the previous pair as it was.
     """
     from safetensors.torch import save_file
 
@@ -58,10 +60,11 @@ def save_checkpoint(stem: str | os.PathLike, model: nn.Module, meta: dict[str, A
         if dtype is not None and v.is_floating_point():
             v = v.to(dtype)
         state[k] = v.contiguous()
-    with atomic_path(weights) as tmp:
+    # Exits in reverse order: the weights are renamed into place, then the sidecar; only renames remain once both are written.
+    with atomic_path(sidecar) as tmp_sidecar, atomic_path(weights) as tmp:
         save_file(state, str(tmp), metadata={"format": FORMAT, "route": str(meta.get("route", ""))})
         digest = sha256_file(tmp)
-    write_json(sidecar, {"format": FORMAT, **meta, "weights": weights.name, "sha256": digest})
+        write_json(tmp_sidecar, {"format": FORMAT, **meta, "weights": weights.name, "sha256": digest})
     return weights
 
 

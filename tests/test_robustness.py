@@ -4,6 +4,7 @@ a checkpoint write that fails."""
 
 from __future__ import annotations
 
+import errno
 import json
 import shutil
 import subprocess
@@ -128,3 +129,63 @@ def test_error_in_a_dataloader_worker_is_one_line_naming_the_file(data_root, tmp
     assert len(errors) == 1 and str(png) in errors[0] and "Traceback" not in err and "worker" not in errors[0]
     with pytest.raises(P2VError, match="DataLoader worker"):  # --debug: the whole story
         main(["--debug", *_eval_args(data_root, tmp_path / "eval", "--workers", "1")])
+
+
+# ---------------------------------------------------------------- a checkpoint write that fails
+
+
+@pytest.mark.parametrize("failing", ["state", "weights", "last.json"])
+def test_disk_full_during_a_checkpoint_leaves_the_previous_one_resumable(tmp_path, monkeypatch, failing):
+    import torch
+
+    import p2v.checkpoint
+    import p2v.io
+    from p2v.train import TrainConfig
+    from p2v.train.state import _load_resume, save_training_state
+
+    out = tmp_path / "run"
+    out.mkdir()
+    torch.manual_seed(0)
+    model = torch.nn.Linear(4, 2)
+    meta = {"route": "uncalibrated", "model_config": {}, "stage_index": 0, "epoch_in_stage": 0, "global_epoch": 1}
+    save_training_state(out, 1, model, meta, {"optimizer": {"step": 1}, "scheduler": {}})
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    weights_1 = model.weight.detach().clone()
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    if failing == "state":
+        monkeypatch.setattr(torch, "save", full)
+    elif failing == "weights":
+        monkeypatch.setattr("safetensors.torch.save_file", full)
+    else:
+        real = p2v.io.write_json
+        monkeypatch.setattr(p2v.io, "write_json", lambda path, obj: full() if Path(path).name == "last.json" else real(path, obj))
+    with torch.no_grad():
+        model.weight.add_(1.0)
+    with pytest.raises(P2VError, match=r"could not write the checkpoint of epoch 2 \(No space left on device\); the previous checkpoint .*epoch 1\) is intact"):
+        save_training_state(out, 2, model, {**meta, "global_epoch": 2, "epoch_in_stage": 1}, {"optimizer": {"step": 2}, "scheduler": {}})
+    monkeypatch.undo()
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing of epoch 2 left, epoch 1 untouched
+    found = _load_resume(TrainConfig(data=str(tmp_path), out=str(out)), out, model)
+    assert found["resumed"] and found["start_epoch"] == 1 and found["opt_state"] == {"step": 1}
+    assert torch.equal(model.weight, weights_1)
+
+
+def test_disk_full_while_saving_best_keeps_the_old_pair(tmp_path, monkeypatch):
+    import torch
+
+    from p2v.checkpoint import load_state, save_checkpoint
+
+    model = torch.nn.Linear(4, 2)
+    save_checkpoint(tmp_path / "best", model, {"route": "uncalibrated", "model_config": {}})
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    monkeypatch.setattr("p2v.checkpoint.sha256_file", lambda path: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device")))
+    with torch.no_grad():
+        model.weight.add_(1.0)
+    with pytest.raises(OSError):
+        save_checkpoint(tmp_path / "best", model, {"route": "uncalibrated", "model_config": {}})
+    monkeypatch.undo()
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    load_state(tmp_path / "best")  # weights and sidecar still agree

@@ -17,23 +17,53 @@ from p2v.train.distributed import unwrap
 def save_training_state(out: Path, global_epoch: int, model: nn.Module, meta: dict[str, Any], train_state: dict[str, Any]) -> None:
     """Write epoch-numbered weights + state, then commit them by atomically replacing ``last.json``.
 
-    A run killed at any point leaves ``last.json`` naming a complete, earlier epoch.
+    A run killed at any point leaves ``last.json`` naming a complete, earlier epoch. A write
+    that fails (a full disk) removes what it wrote of this epoch and raises :class:`P2VError`
+    saying which checkpoint is intact: the run resumes from it.
     """
     from p2v.checkpoint import save_checkpoint, sha256_file
     from p2v.io import atomic_path, write_json
 
     stem = out / f"epoch-{global_epoch:04d}"
     state_path = stem.with_suffix(".state.pt")
-    with atomic_path(state_path) as tmp:
-        torch.save(train_state, tmp)
-    save_checkpoint(stem, model, meta)
-    full = __import__("json").loads(stem.with_suffix(".json").read_text())
-    full.update(state=state_path.name, state_sha256=sha256_file(state_path))
-    write_json(out / "last.json", full)
+    try:
+        with atomic_path(state_path) as tmp:
+            torch.save(train_state, tmp)
+        save_checkpoint(stem, model, meta)
+        full = __import__("json").loads(stem.with_suffix(".json").read_text())
+        full.update(state=state_path.name, state_sha256=sha256_file(state_path))
+        write_json(out / "last.json", full)
+    except OSError as e:
+        committed = _committed_files(out)
+        for path in (state_path, stem.with_suffix(".safetensors"), stem.with_suffix(".json")):
+            if path.name not in committed:
+                path.unlink(missing_ok=True)
+        intact = f"the previous checkpoint ({out / 'last.json'}, epoch {_committed_epoch(out)}) is intact; the same command resumes from it" if committed else "no earlier checkpoint"
+        raise P2VError(f"could not write the checkpoint of epoch {global_epoch} ({e.strerror or e}); {intact}", out) from e
     stem.with_suffix(".json").unlink()
     for old in out.glob("epoch-*"):  # keep only the committed epoch
         if not old.name.startswith(stem.name):
             old.unlink(missing_ok=True)
+
+
+def _committed_files(out: Path) -> set[str]:
+    """The file names the committed ``last.json`` refers to (empty without one)."""
+    import json
+
+    try:
+        meta = json.loads((out / "last.json").read_text())
+    except (OSError, ValueError):
+        return set()
+    return {str(meta.get("weights", "")), str(meta.get("state", ""))} - {""}
+
+
+def _committed_epoch(out: Path) -> int | str:
+    import json
+
+    try:
+        return json.loads((out / "last.json").read_text()).get("global_epoch", "?")
+    except (OSError, ValueError):
+        return "?"
 
 
 def init_from_checkpoint(
