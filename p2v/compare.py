@@ -77,7 +77,12 @@ def _colmap_cameras_to_input_frame(cams, lr_size: float, crop: tuple[float, floa
     return cams.resized(int(lr_size), int(lr_size)).cropped(*crop).resized(out_size, out_size)
 
 
-def compare(cfg: CompareConfig, progress: bool = True) -> dict[str, Any]:
+def compare(cfg: CompareConfig, progress: bool = True, predictions=None) -> dict[str, Any]:
+    """Score every route in ``cfg.routes`` at every view count; the summary dict of compare.json.
+
+    ``predictions`` (a :class:`p2v.report.PredictionStore`) receives every scored prediction
+    with its IoU, and keeps what compare.html shows.
+    """
     from tqdm import tqdm
 
     from calib import Cameras
@@ -128,6 +133,8 @@ def compare(cfg: CompareConfig, progress: bool = True) -> dict[str, Any]:
         if cfg.fscore:
             metrics["fscore@1%"] = [fscore(prob.cpu(), gt.cpu(), level=cfg.threshold)]
         acc.add(sample["taxonomy_id"], metrics, key=(route, n), sample_ids=sample["model_id"])
+        if predictions is not None:
+            predictions.add(route, n, sample, prob, float(metrics[f"iou@{cfg.threshold:g}"][0]))
 
     with torch.inference_mode(), tempfile.TemporaryDirectory(prefix="p2v-compare-") as tmp:
         for idx in tqdm(range(len(ds)), desc="comparing", disable=not progress):

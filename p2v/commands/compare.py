@@ -64,7 +64,10 @@ def write_outputs(result: dict, out: Path) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    import time
+
     from p2v.compare import CompareConfig, compare
+    from p2v.report import PredictionStore, write_compare_html
 
     cfg = CompareConfig(
         data=args.data,
@@ -80,9 +83,13 @@ def run(args: argparse.Namespace) -> int:
         uncalibrated_model=args.model,
         calibrated_model=args.lsm_model,
     )
-    result = compare(cfg)
+    store = PredictionStore(views=max(cfg.views), threshold=cfg.threshold)
+    result = compare(cfg, predictions=store)
     out = Path(args.out)
     table = write_outputs(result, out)
+    t0 = time.perf_counter()
+    write_compare_html(out / "compare.html", result, store, out / "compare.png")
+    seconds = time.perf_counter() - t0
     print(table)
-    print(f"wrote {out / 'compare.json'}, compare.md, compare.csv, compare.png")
+    print(f"wrote {out / 'compare.json'}, compare.md, compare.csv, compare.png, compare.html ({seconds:.2f} s)")
     return 0

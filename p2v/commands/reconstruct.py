@@ -31,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--chunk", type=int, default=16, help="views per encoder/decoder batch (bounded memory for many views)")
     p.add_argument("--fp32", action="store_true", help="float32 throughout (default: bf16 weights and autocast where the CPU or GPU supports bf16)")
     p.add_argument("--no-preview", action="store_true")
+    p.add_argument("--no-report", action="store_true", help="do not write report.html (the interactive, self-contained page)")
     p.set_defaults(func=run)
 
 
@@ -96,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
     recon = None
     sim = None
     points = None
+    shown_cams = None  # cameras drawn in report.html (object frame)
     if args.poses:
         from calib.align import normalize_frame
         from calib.colmap import PoseEstimationError
@@ -109,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
             views, cams_prep, info = prepare_views([rgba[i] for i in keep], cams, mask_mode=args.mask)
             lsm, meta = load_checkpoint(resolve_model(args.lsm_model, "calibrated"))
             recon = reconstruct_calibrated(lsm, views, cams_prep, bf16=not args.fp32)
+            shown_cams = cams
             report.update(route="calibrated", model=meta.get("name", str(args.lsm_model or "bundled")), views_used=[paths[i].name for i in keep], dropped=[p.name for i, p in enumerate(paths) if i not in keep])
         except PoseEstimationError as e:
             print(f"p2v reconstruct: pose estimation failed ({e}); falling back to the uncalibrated route", file=sys.stderr)
@@ -147,6 +150,14 @@ def run(args: argparse.Namespace) -> int:
         path = out / "preview.png"
         save_preview(path, rgba, prob, placement, title=f"{report['route']} route, {len(rgba)} view(s)")
         files.append(str(path))
+    if not args.no_report:
+        from p2v.report import write_report_html
+
+        t1 = time.perf_counter()
+        grid_points = sim.apply_points(np.asarray(points)) if sim is not None and points is not None and len(points) else None
+        path = write_report_html(out / "report.html", report, rgba, prob, placement, args.threshold, mesh=mesh, cameras=shown_cams, points=grid_points, image_names=[p.name for p in paths])
+        files.append(str(path))
+        report["report_html_seconds"] = time.perf_counter() - t1
     report["files"] = files
     write_json(out / "report.json", report)
     occupied = int((prob >= args.threshold).sum())
