@@ -68,14 +68,14 @@ def evaluate(model: nn.Module, route, dataset, cfg: EvalConfig, device: torch.de
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
-    from p2v.data.r2n2 import collate
+    from p2v.data.r2n2 import collate, skip_bad_samples
     from p2v.metrics import MetricAccumulator, fscore, iou, upsample_volume
     from p2v.models.inference import inference_autocast, inference_model
     from p2v.train import to_device
 
     device = torch.device(device)
     model = inference_model(model, device, cfg.bf16, cfg.fast)
-    loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers, collate_fn=collate)
+    loader = skip_bad_samples(DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers, collate_fn=collate), dataset)
     from p2v.synth import CATEGORIES
 
     acc = MetricAccumulator(taxonomy_names=dict(CATEGORIES))

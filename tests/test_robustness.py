@@ -189,3 +189,37 @@ def test_disk_full_while_saving_best_keeps_the_old_pair(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
     load_state(tmp_path / "best")  # weights and sidecar still agree
+
+
+def test_eval_skips_a_bad_sample_counts_and_lists_it(data_root, tmp_path, capsys):
+    png = _corrupt_png(data_root)
+    assert main(_eval_args(data_root, tmp_path / "eval", "--workers", "1", "--on-bad-sample", "skip", "--max-bad-fraction", "0.5")) == 0
+    report = json.loads((tmp_path / "eval" / "eval.json").read_text())
+    tax, model = _models(data_root)[0]
+    assert report["samples"] == 2 and report["bad_samples"]["bad"] == 1 and report["bad_samples"]["of"] == 3
+    assert report["bad_samples"]["samples"] == [{"sample": f"{tax}/{model}", "file": str(png), "error": report["bad_samples"]["samples"][0]["error"]}]
+    captured = capsys.readouterr()
+    assert "skipped 1 bad samples of 3" in captured.out and f"warning: skipped bad sample {tax}/{model}" in captured.err
+
+
+def test_eval_stops_when_more_than_the_stated_fraction_is_bad(data_root, tmp_path, capsys):
+    _corrupt_png(data_root)
+    assert main(_eval_args(data_root, tmp_path / "eval", "--workers", "0", "--on-bad-sample", "skip")) == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("p2v eval: error:")]
+    assert len(errors) == 1 and "1 of 3 test samples are bad, more than the 1.0% that --on-bad-sample skip tolerates" in errors[0]
+    assert not (tmp_path / "eval" / "eval.json").exists()
+
+
+def test_train_skips_a_bad_sample_and_lists_it_in_the_run(data_root, tmp_path, capsys):
+    tax, model = _models(data_root)[1]
+    vox = data_root / "ShapeNetVox32" / tax / model / "model.binvox"
+    vox.write_bytes(b"#binvox 1\ndim 32 32 32\n")  # header only: every draw of this sample fails
+    out = tmp_path / "run"
+    args = ["train", "--data", str(data_root), "--out", str(out), "--stage1-epochs", "1", "--stage2-epochs", "0", "--batch-size", "3", "--workers", "0"]  # one batch: all 3
+    assert main([*args, "--on-bad-sample", "skip", "--max-bad-fraction", "0.5"]) == 0
+    listed = json.loads((out / "bad_samples.json").read_text())
+    assert set(listed) == {"train", "val"} and all(v["total"] == 3 and list(v["samples"]) == [f"{tax}/{model}"] for v in listed.values())
+    assert listed["train"]["samples"][f"{tax}/{model}"]["file"] == str(vox)
+    assert "skipped bad samples: 1 train, 1 val" in capsys.readouterr().out
+    assert main([*args, "--no-resume", "--out", str(tmp_path / "run2")]) == 2  # the default policy: the error, on one line
+    assert str(vox) in capsys.readouterr().err

@@ -24,6 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-baseline", action="store_true", help="skip the category-mean floor (mean training grid per category, threshold chosen on val)")
     p.add_argument("--fp32", action="store_true", help="float32 throughout (default: bf16 weights and autocast where the CPU or GPU supports bf16)")
     p.add_argument("--out", required=True, help="folder for eval.json, eval.md, iou_vs_views.png")
+    from p2v.commands.train import add_bad_sample_options
+
+    add_bad_sample_options(p)
     p.set_defaults(func=run)
 
 
@@ -59,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
         preprocess=Preprocess(train=False),
         random_views=False,
         max_objects_per_category=args.max_objects_per_category,
+        on_bad_sample=args.on_bad_sample,
+        max_bad_fraction=args.max_bad_fraction,
     )
     if len(dataset) == 0:
         raise P2VError(f"the {args.subset} split is empty", args.data)
@@ -72,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = EvalConfig(view_counts=tuple(args.views), thresholds=tuple(args.thresholds), fscore=not args.no_fscore, hires=args.hires, batch_size=args.batch_size, workers=args.workers, bf16=not args.fp32)
     summary = evaluate(model, route, dataset, cfg, gt_hires=gt_hires)
     summary.update(model=str(stem), route=route.name, model_config=meta["model_config"], data=str(args.data), subset=args.subset)
+    if dataset.bad_samples is not None:
+        summary["bad_samples"] = dataset.bad_samples.summary()
     floor = None
     if not args.no_baseline and not args.hires:
         from p2v.baseline import CategoryMeanBaseline
@@ -96,5 +103,7 @@ def run(args: argparse.Namespace) -> int:
         series["category-mean floor"] = {n: floor["mean_over_samples"]["iou@0.3"] for n in summary["view_counts"]}
     plot_iou_vs_views(series, out / "iou_vs_views.png", title=f"IoU@0.3 against views — {args.subset} split")
     print(table)
+    if dataset.bad_samples is not None and dataset.bad_samples.entries:
+        print(f"skipped {len(dataset.bad_samples.entries)} bad samples of {dataset.bad_samples.total} (listed in eval.json)")
     print(f"wrote {out / 'eval.json'}, {out / 'eval.md'}, {out / 'iou_vs_views.png'}")
     return 0

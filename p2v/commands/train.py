@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -39,8 +40,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--val-views", type=int, default=0)
     p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True, help="resume from OUT/last.json if present")
     p.add_argument("--init", dest="init_from", help="start from another checkpoint's matching tensors (e.g. a stage-1 run)")
+    add_bad_sample_options(p)
     p.add_argument("--print-config", action="store_true", help="print the config as JSON and exit")
     p.set_defaults(func=run)
+
+
+def add_bad_sample_options(p: argparse.ArgumentParser) -> None:
+    """``--on-bad-sample`` and ``--max-bad-fraction`` (p2v train and p2v eval)."""
+    p.add_argument(
+        "--on-bad-sample", choices=["error", "skip"], default="error",
+        help="a sample whose files cannot be read: stop with its error (default), or skip it, count it and list it (train: OUT/bad_samples.json, eval: eval.json)",
+    )
+    p.add_argument("--max-bad-fraction", type=float, default=0.01, help="with --on-bad-sample skip: stop once more than this fraction of a split is bad (default 0.01)")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -87,6 +98,8 @@ def config_from_args(args: argparse.Namespace):
         steps_per_epoch=args.steps_per_epoch,
         resume=args.resume,
         init_from=args.init_from,
+        on_bad_sample=args.on_bad_sample,
+        max_bad_fraction=args.max_bad_fraction,
     )
 
 
@@ -99,4 +112,8 @@ def run(args: argparse.Namespace) -> int:
 
     summary = train(cfg, backbone_weights=args.backbone_weights)
     print(f"best validation IoU@0.3 {summary['best_val_iou']:.4f} (epoch {summary['best_epoch']}); checkpoints in {summary['out']}")
+    bad = Path(cfg.out) / "bad_samples.json"
+    if cfg.on_bad_sample == "skip" and bad.is_file():
+        counts = {split: len(v.get("samples", {})) for split, v in json.loads(bad.read_text()).items()}
+        print(f"skipped bad samples: {', '.join(f'{n} {split}' for split, n in counts.items())} (listed in {bad})")
     return 0

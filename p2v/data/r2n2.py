@@ -42,6 +42,8 @@ SPLITS = ("train", "val", "test")
 RESOLUTIONS = (32, 64, 128, 256)
 SPLIT_FILE_NAMES = ("split.json", "ShapeNet.json")
 METADATA_COLUMNS = "azimuth elevation in_plane distance_ratio fov"
+BAD_SAMPLE_POLICIES = ("error", "skip")
+BAD_SAMPLE = "bad_sample"  # the key of a sample that could not be read (on_bad_sample="skip")
 # A folder name and nothing more: no separators, no drive letters, not '.' or '..'.
 _ID_RE = re.compile(r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]*$")
 
@@ -269,6 +271,13 @@ class R2N2Dataset(Dataset):
         strict: raise on models listed in the split but missing on disk (default: skip them
             with one warning).
         cache_images: keep decoded uint8 views in memory (LRU, ``cache_max_bytes`` per process).
+        on_bad_sample: ``"error"`` (default): a file that cannot be read raises its P2VError;
+            ``"skip"``: the sample is yielded as ``{BAD_SAMPLE: {sample, file, error}}``, which
+            :func:`collate` drops and :func:`skip_bad_samples` records in :attr:`bad_samples`.
+        max_bad_fraction: with ``"skip"``, stop (P2VError) once more than this fraction of the
+            split's samples is bad.
+        bad_sample_log: with ``"skip"``, a JSON file that keeps the list (see :class:`BadSampleLog`);
+            samples it already lists are left out from the start.
 
     A sample is a dict: ``images`` (V, 3, 224, 224) float32, ``voxels`` (R, R, R) float32
     ``[x, y, z]``, ``taxonomy_id`` / ``model_id`` str, ``view_ids`` (V,) long, the cameras of
@@ -292,6 +301,9 @@ class R2N2Dataset(Dataset):
         strict: bool = False,
         cache_images: bool = False,
         cache_max_bytes: int = 4 << 30,
+        on_bad_sample: str = "error",
+        max_bad_fraction: float = 0.01,
+        bad_sample_log: str | os.PathLike | None = None,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -322,6 +334,15 @@ class R2N2Dataset(Dataset):
             if strict:
                 raise P2VError(msg, self.root)
             warnings.warn(f"{self.root}: {msg}; skipped", stacklevel=2)
+        if on_bad_sample not in BAD_SAMPLE_POLICIES:
+            raise P2VError(f"unknown bad-sample policy {on_bad_sample!r} (choose from {', '.join(BAD_SAMPLE_POLICIES)})")
+        self.on_bad_sample = on_bad_sample
+        self._hashed_models = list(self.models)  # what the data is, whatever was found broken in it
+        self.bad_samples: BadSampleLog | None = None
+        if on_bad_sample == "skip":
+            self.bad_samples = BadSampleLog(split, len(self.models), max_bad_fraction, bad_sample_log)
+            known = self.bad_samples.known()
+            self.models = [m for m in self.models if f"{m.taxonomy_id}/{m.model_id}" not in known]
         if not self.models:
             raise P2VError(f"no models to load for split '{split}' (split file {self.split_path})", self.root)
         self._meta: dict[int, tuple[list[str], np.ndarray]] = {}
@@ -391,6 +412,15 @@ class R2N2Dataset(Dataset):
         return len(self.models)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        if self.on_bad_sample == "error":
+            return self._sample(index)
+        try:
+            return self._sample(index)
+        except P2VError as e:
+            m = self.models[index]
+            return {BAD_SAMPLE: {"sample": f"{m.taxonomy_id}/{m.model_id}", "file": e.path, "error": str(e)}}
+
+    def _sample(self, index: int) -> dict[str, Any]:
         m = self.models[index]
         # Seeded from torch's generator, which DataLoader seeds per worker: reproducible
         # under torch.manual_seed, different in each worker.
@@ -420,21 +450,122 @@ class R2N2Dataset(Dataset):
 
     def hash(self) -> str:
         """:func:`dataset_hash` of this data set's models."""
-        return _hash_models(self.root, self.split, self.split_path, self.models, self.rendering_root, self.voxel_root)
+        return _hash_models(self.root, self.split, self.split_path, self._hashed_models, self.rendering_root, self.voxel_root)
 
 
 # ---------------------------------------------------------------- helpers
 
 
 def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
-    """Stack a list of samples: tensors along a new batch dimension, everything else into lists."""
+    """Stack a list of samples: tensors along a new batch dimension, everything else into lists.
+
+    Samples that could not be read (``on_bad_sample="skip"``) are left out; their records go
+    to ``out[BAD_SAMPLE]`` (a batch of only bad samples has nothing else).
+    """
     if not samples:
         raise ValueError("collate needs at least one sample")
+    bad = [s[BAD_SAMPLE] for s in samples if BAD_SAMPLE in s]
+    good = [s for s in samples if BAD_SAMPLE not in s]
     out: dict[str, Any] = {}
-    for key in samples[0]:
-        vals = [s[key] for s in samples]
+    for key in good[0] if good else ():
+        vals = [s[key] for s in good]
         out[key] = torch.stack(vals) if isinstance(vals[0], torch.Tensor) else vals
+    if bad:
+        out[BAD_SAMPLE] = bad
     return out
+
+
+class BadSampleLog:
+    """The samples of one split dropped under ``on_bad_sample="skip"``: counted, listed, bounded.
+
+    DataLoader workers only mark a sample as bad; the main process records it here
+    (:func:`skip_bad_samples`), prints one warning line per sample, and raises
+    :class:`P2VError` once more than ``max_fraction`` of the split's ``total`` samples is bad.
+    With a ``path`` the list lives in that JSON file (``{split: {"total", "samples": {id:
+    {file, error}}}}``, rewritten atomically at each new entry): every data set of a run (each
+    stage, a resume) reads it, leaves those samples out from the start, and adds to it.
+    """
+
+    def __init__(self, split: str, total: int, max_fraction: float = 0.01, path: str | os.PathLike | None = None):
+        if not 0 <= max_fraction <= 1:
+            raise P2VError(f"the fraction of bad samples to tolerate must be in [0, 1], got {max_fraction}")
+        self.split, self.total, self.max_fraction = split, int(total), float(max_fraction)
+        self.path = None if path is None else Path(path)
+        self.entries: dict[str, dict[str, Any]] = {}
+        if self.path is not None and self.path.is_file():
+            try:
+                self.entries = dict(json.loads(self.path.read_text()).get(split, {}).get("samples", {}))
+            except (OSError, ValueError, AttributeError) as e:
+                raise P2VError(f"cannot read the list of bad samples ({e}); delete it to start the list afresh", self.path) from None
+
+    def known(self) -> set[str]:
+        """Ids (``taxonomy/model``) of the samples already found bad."""
+        return set(self.entries)
+
+    def record(self, bad: list[dict[str, Any]]) -> None:
+        """Add the bad samples of one batch; raise P2VError when there are too many."""
+        import sys
+
+        new = [b for b in bad if b["sample"] not in self.entries]
+        for b in new:
+            self.entries[b["sample"]] = {"file": b.get("file"), "error": b.get("error")}
+            print(f"warning: skipped bad sample {b['sample']} ({len(self.entries)} of {self.total} {self.split} samples so far): {b.get('error')}", file=sys.stderr)
+        if new and self.path is not None:
+            from p2v.io import write_json
+
+            try:
+                book = json.loads(self.path.read_text()) if self.path.is_file() else {}
+            except (OSError, ValueError):
+                book = {}
+            book[self.split] = {"total": self.total, "samples": self.entries}
+            write_json(self.path, book)
+        if len(self.entries) > self.max_fraction * self.total:
+            where = f" (listed in {self.path})" if self.path is not None else ""
+            first = next(iter(self.entries.values()))
+            raise P2VError(
+                f"{len(self.entries)} of {self.total} {self.split} samples are bad, more than the {self.max_fraction:.1%} that --on-bad-sample skip"
+                f" tolerates{where}; the first: {first['error']} (p2v check DATA lists every broken file)"
+            )
+
+    def summary(self) -> dict[str, Any]:
+        """What ``eval.json`` records: the policy, the count, and every bad sample's file and error."""
+        return {
+            "policy": "skip",
+            "split": self.split,
+            "bad": len(self.entries),
+            "of": self.total,
+            "max_fraction": self.max_fraction,
+            "samples": [{"sample": k, **v} for k, v in self.entries.items()],
+        }
+
+
+class _SkipBadSamples:
+    """A DataLoader that records and drops bad samples (see :func:`skip_bad_samples`)."""
+
+    def __init__(self, loader, log: BadSampleLog):
+        self.loader, self.log = loader, log
+
+    def __len__(self) -> int:
+        return len(self.loader)
+
+    def __iter__(self):
+        for batch in self.loader:
+            bad = batch.pop(BAD_SAMPLE, None)
+            if bad:
+                self.log.record(bad)
+            if batch:
+                yield batch
+
+
+def skip_bad_samples(loader, dataset):
+    """``loader`` as it is, or, when ``dataset`` (or the data set it wraps: ``.dataset``) skips bad
+    samples, an iterable of its batches with the bad samples recorded in its
+    :class:`BadSampleLog` and batches of only bad samples left out."""
+    base = dataset
+    while getattr(base, "bad_samples", None) is None and hasattr(base, "dataset"):
+        base = base.dataset
+    log = getattr(base, "bad_samples", None)
+    return loader if log is None else _SkipBadSamples(loader, log)
 
 
 def cameras(sample: dict[str, Any]) -> Cameras:

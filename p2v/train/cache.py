@@ -101,6 +101,11 @@ def build_cache(
         if out is not None:
             out.flush()
             del out
+        if row != len(dataset):  # samples dropped by --on-bad-sample skip: the rows would not line up
+            raise P2VError(
+                f"{len(dataset) - row} bad samples were skipped while building the stage-2 cache; they are listed in the run's"
+                " bad_samples.json and left out from now on: run the same command again to resume"
+            )
     np.save(folder / "voxels.npy", voxels)
     write_json(meta_path, {"key": key, "shape": [len(dataset), draws], "resolution": r})
     model.train(was_training)

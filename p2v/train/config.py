@@ -52,6 +52,8 @@ class TrainConfig:
     stage2_cache: bool = True  # frozen stages: decode the views once (p2v.stage2_cache), train on the cached grids
     cache_draws: int = 0  # augmented views cached per object (0: the stage's max_views + 1)
     cache_dtype: str = "float16"
+    on_bad_sample: str = "error"  # "skip": drop samples whose files cannot be read, listed in OUT/bad_samples.json
+    max_bad_fraction: float = 0.01  # skip: stop once more than this fraction of a split is bad
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -68,8 +68,14 @@ def yaw_augment(batch: dict[str, Any], epoch_seed: int) -> dict[str, Any]:
 
 
 def make_dataset(cfg: TrainConfig, split: str, n_views: int, train: bool, augment: bool = True):
+    """The R2N2 data set of a split; with ``cfg.on_bad_sample == "skip"`` its bad samples are listed in ``OUT/bad_samples.json``."""
+    from pathlib import Path
+
     from p2v.data.augment import Preprocess
     from p2v.data.r2n2 import R2N2Dataset
+
+    if cfg.on_bad_sample == "skip" and torch.distributed.is_available() and torch.distributed.is_initialized():
+        raise P2VError("--on-bad-sample skip is for single-process runs (ranks would take unequal steps); run p2v check DATA and fix the data")
 
     return R2N2Dataset(
         cfg.data,
@@ -82,6 +88,9 @@ def make_dataset(cfg: TrainConfig, split: str, n_views: int, train: bool, augmen
         random_views=train,
         max_objects_per_category=cfg.max_objects_per_category,
         cache_images=cfg.cache_images,
+        on_bad_sample=cfg.on_bad_sample,
+        max_bad_fraction=cfg.max_bad_fraction,
+        bad_sample_log=Path(cfg.out) / "bad_samples.json",
     )
 
 
@@ -160,7 +169,7 @@ def make_loader(
     """
     from torch.utils.data import DataLoader
 
-    from p2v.data.r2n2 import collate
+    from p2v.data.r2n2 import collate, skip_bad_samples
 
     if not distributed:
         ranks = Ranks()
@@ -169,7 +178,7 @@ def make_loader(
 
         ranks = Ranks(dist.get_rank(), dist.get_world_size())
     sampler = GlobalBatchSampler(len(dataset), batch_size, ranks.rank, ranks.world, shuffle, seed, drop_last)
-    return DataLoader(
+    loader = DataLoader(
         dataset,
         batch_sampler=sampler,
         num_workers=workers,
@@ -178,3 +187,4 @@ def make_loader(
         worker_init_fn=_worker_init,
         persistent_workers=False,
     )
+    return skip_bad_samples(loader, dataset)  # the loader itself unless the data set skips bad samples
