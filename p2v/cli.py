@@ -18,6 +18,7 @@ COMMANDS = [
     "p2v.data.command",  # voxelize
     "p2v.commands.train",  # train
     "p2v.commands.evaluate",  # eval
+    "p2v.commands.check",  # check
     "p2v.commands.reconstruct",  # reconstruct
     "calib.command",  # poses
     "p2v.commands.compare",  # compare

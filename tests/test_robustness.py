@@ -50,7 +50,7 @@ def _corrupt_png(root: Path, view: int = 0, which: int = 0) -> Path:
 def test_python_dash_m_p2v_runs_the_cli():
     out = subprocess.run([sys.executable, "-m", "p2v", "--help"], capture_output=True, text=True, cwd=REPO, timeout=120, check=False)
     assert out.returncode == 0, out.stderr
-    assert "usage: p2v" in out.stdout and "train" in out.stdout
+    assert "usage: p2v" in out.stdout and "train" in out.stdout and "check" in out.stdout
 
 
 # ---------------------------------------------------------------- split file
@@ -223,3 +223,30 @@ def test_train_skips_a_bad_sample_and_lists_it_in_the_run(data_root, tmp_path, c
     assert "skipped bad samples: 1 train, 1 val" in capsys.readouterr().out
     assert main([*args, "--no-resume", "--out", str(tmp_path / "run2")]) == 2  # the default policy: the error, on one line
     assert str(vox) in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_check_finds_a_missing_and_a_corrupt_file(data_root, tmp_path, capsys, workers):
+    report = tmp_path / "check.json"
+    assert main(["check", str(data_root), "--workers", workers, "--report", str(report)]) == 0
+    assert "all files read" in capsys.readouterr().out and json.loads(report.read_text())["ok"]
+    png = _corrupt_png(data_root, view=3)
+    tax, model = _models(data_root)[2]
+    vox = data_root / "ShapeNetVox32" / tax / model / "model.binvox"
+    vox.unlink()
+    meta = data_root / "ShapeNetRendering" / tax / model / "rendering" / "rendering_metadata.txt"
+    lines = meta.read_text().splitlines()
+    lines[1] = "10 30 0 -0.8 25"  # a negative distance
+    meta.write_text("\n".join(lines) + "\n")
+    assert main(["check", str(data_root), "--workers", workers, "--report", str(report)]) == 1
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 and out[0].startswith("checked 3 models") and "2 broken, 1 missing and 2 corrupt files" in out[0]
+    got = json.loads(report.read_text())
+    assert not got["ok"] and got["models"] == 3 and got["not_in_split"] == 0
+    assert {(p["file"], p["kind"]) for p in got["problems"]} == {(str(png), "corrupt"), (str(vox), "missing"), (str(meta), "corrupt")}
+    assert any("line 2: distance ratio must be > 0" in p["error"] for p in got["problems"])
+
+
+def test_check_refuses_what_is_not_a_data_root(tmp_path, capsys):
+    assert main(["check", str(tmp_path), "--report", str(tmp_path / "check.json")]) == 2
+    assert "no split file" in capsys.readouterr().err
