@@ -6,9 +6,8 @@ from npm into ``p2v/report_assets``), the page's viewer script, the input views 
 JPEG) and the plot (PNG) are inline, and the geometry is inline data, zlib-compressed and
 base64-encoded, inflated by the browser's ``DecompressionStream``:
 
-* voxel grids as ``uint8`` probabilities (``round(255 p)``, values below
-  :data:`VOXEL_FLOOR` zeroed so that they compress), drawn as the exposed faces of the voxels
-  at or above a threshold the page's slider sets;
+* voxel grids as ``uint8`` probabilities in steps of 0.05 (:data:`VOXEL_LEVELS`), drawn as the
+  exposed faces of the voxels at or above a threshold the page's slider sets;
 * meshes with ``uint16`` positions quantised over their bounding box, points likewise, and
   camera frustums as line segments.
 
@@ -40,8 +39,10 @@ from p2v.grid import GridPlacement
 from p2v.io import write_text
 
 ASSETS = Path(__file__).resolve().parent / "report_assets"
-VOXEL_FLOOR = 0.05
-"""Probabilities below this are stored as 0 (the page's threshold slider starts here)."""
+VOXEL_LEVELS = 20
+"""Voxel probabilities are stored as ``floor(p · 20)``: the page's threshold slider moves in
+steps of 1/20 = 0.05, and ``p ≥ k/20`` is exactly ``stored ≥ k``; coarse levels compress well."""
+VOXEL_FLOOR = 1.0 / VOXEL_LEVELS
 ROUTE_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f")
 """matplotlib's default cycle, so a route has the colour it has in compare.png."""
 GT_COLOR = "#9a9a9a"
@@ -51,24 +52,31 @@ SURFACE_COLOR = "#6f9fd8"
 # --------------------------------------------------------------------------- encoding
 
 
-def _pack(array: np.ndarray) -> str:
-    """zlib (level 9) + base64 of an array's little-endian bytes."""
+def _pack(array: np.ndarray, level: int = 9) -> str:
+    """zlib (``level``) + base64 of an array's little-endian bytes."""
     a = np.ascontiguousarray(array)
     if a.dtype.byteorder == ">":
         a = a.astype(a.dtype.newbyteorder("<"))
-    return base64.b64encode(zlib.compress(a.tobytes(), 9)).decode("ascii")
+    return base64.b64encode(zlib.compress(a.tobytes(), level)).decode("ascii")
 
 
-def encode_volume(prob, placement: GridPlacement, floor: float = VOXEL_FLOOR) -> dict[str, Any]:
-    """A voxel layer: ``prob (R, R, R)`` in ``[0, 1]`` as zlib'd ``uint8`` with its placement."""
+def _repack(layer: dict[str, Any]) -> dict[str, Any]:
+    """``layer`` with its voxel data recompressed at zlib level 9."""
+    raw = zlib.decompress(base64.b64decode(layer["data"]))
+    return {**layer, "data": base64.b64encode(zlib.compress(raw, 9)).decode("ascii")}
+
+
+def encode_volume(prob, placement: GridPlacement, levels: int = VOXEL_LEVELS, compression: int = 9) -> dict[str, Any]:
+    """A voxel layer: ``prob (R, R, R)`` in ``[0, 1]`` as zlib'd (``compression``) ``uint8`` ``floor(p · levels)`` with its placement."""
     v = _numpy(prob)
     if v.ndim != 3 or len(set(v.shape)) != 1:
         raise ValueError(f"encode_volume: prob must be a cubic (R, R, R) grid, got shape {v.shape}")
     if placement.resolution != v.shape[0]:
         raise ValueError(f"encode_volume: placement resolution {placement.resolution} != grid size {v.shape[0]}")
-    q = np.rint(np.clip(np.nan_to_num(v), 0.0, 1.0) * 255.0).astype(np.uint8)
-    q[v < floor] = 0
-    return {"type": "voxels", "r": int(v.shape[0]), "translate": [float(t) for t in placement.translate], "scale": float(placement.scale), "data": _pack(q)}
+    if not 1 <= levels <= 255:
+        raise ValueError(f"encode_volume: levels must be in 1..255, got {levels}")
+    q = np.floor(np.clip(np.nan_to_num(v), 0.0, 1.0) * levels + 1e-6).astype(np.uint8)
+    return {"type": "voxels", "levels": int(levels), "r": int(v.shape[0]), "translate": [float(t) for t in placement.translate], "scale": float(placement.scale), "data": _pack(q, compression)}
 
 
 def _quantize(points: np.ndarray) -> dict[str, Any]:
@@ -189,6 +197,7 @@ table.grid th, table.grid td { border-bottom: 1px solid #e3e5e8; padding: 3px 9p
 .inputs img { display: block; max-width: 140px; max-height: 140px; border: 1px solid #d6d9de; }
 .why { background: #f6f7f9; border-left: 4px solid #6f9fd8; padding: 8px 12px; margin: 8px 0; }
 .why.fallback { border-left-color: #d62728; }
+.side { display: flex; flex-wrap: wrap; gap: 16px; align-items: flex-start; }
 .row { display: flex; gap: 8px; flex-wrap: wrap; } .row .view { width: 220px; height: 220px; }
 .muted { color: #667; font-size: 12px; } pre { background: #f6f7f9; padding: 8px; overflow: auto; max-height: 360px; font-size: 12px; }
 .no-webgl-note { display: none; color: #b00; } body.no-webgl .no-webgl-note { display: block; }
@@ -213,9 +222,10 @@ def _esc(v: Any) -> str:
 
 
 def _threshold_slider(threshold: float, label: str = "voxels at p ≥") -> str:
-    t = min(max(threshold, VOXEL_FLOOR), 0.95)
+    step = 1.0 / VOXEL_LEVELS
+    t = min(max(threshold, step), 1.0 - step)
     return (
-        f"<label>{_esc(label)} <input type=\"range\" id=\"threshold\" min=\"{VOXEL_FLOOR:g}\" max=\"0.95\" step=\"0.05\" value=\"{t:g}\"> "
+        f"<label>{_esc(label)} <input type=\"range\" id=\"threshold\" min=\"{step:g}\" max=\"{1 - step:g}\" step=\"{step:g}\" value=\"{t:g}\"> "
         f"<span id=\"threshold-value\">{t:.2f}</span></label>"
     )
 
@@ -258,12 +268,14 @@ def build_report_html(
     if has_cams:
         K, R, t, size = (np.asarray(a.detach().cpu().double().numpy() if hasattr(a, "detach") else a) for a in (cameras.K, cameras.R, cameras.t, cameras.size))
         centers = np.einsum("nji,nj->ni", R, -t)
-        lines = encode_lines(camera_frustums(K, R, t, size, depth=0.2 * placement.scale))
+        lines = encode_lines(camera_frustums(K, R, t, size, depth=0.3 * placement.scale))
         if lines is not None:
             layers.append({**lines, "color": "#d62728", "tag": "cameras"})
         grid_center = np.asarray(placement.translate) + placement.scale / 2.0
-        radius = max(float(np.linalg.norm(centers - grid_center, axis=1).max()) * 1.1, placement.scale)
-        fits["all"] = _fit(grid_center, radius)
+        # A ring of cameras seen from above fills less than its bounding sphere: frame 85 % of it.
+        radius = max(float(np.linalg.norm(centers - grid_center, axis=1).max()) * 0.85, placement.scale)
+        fits["all"] = {**_fit(grid_center, radius), "elevation": 35.0}
+        fits["initial"] = "all"  # cameras in sight first; "fit object" zooms in
     pts = encode_points(points) if points is not None else None
     if pts is not None:
         layers.append({**pts, "color": "#303642", "tag": "points", "size": 2})
@@ -365,11 +377,11 @@ class PredictionStore:
             scale = float(np.asarray(sample["grid_scale"][0])) if "grid_scale" in sample else 1.0
             grid = GridPlacement(int(gt.shape[0]), translate, scale)
             solid = gt >= 0.5
-            obj = self.objects[key] = {"grid": grid, "gt": encode_volume(solid.astype(np.float32), grid), "occupied": solid, "routes": {}, "iou": {}}
+            obj = self.objects[key] = {"grid": grid, "gt": encode_volume(solid.astype(np.float32), grid, compression=1), "occupied": solid, "routes": {}, "iou": {}}
         p = _numpy(prob)
         if p.shape == obj["occupied"].shape:
             obj["occupied"] = obj["occupied"] | (p >= self.threshold)  # the views frame every route's result
-        obj["routes"][route] = encode_volume(p, obj["grid"].with_resolution(p.shape[0]))
+        obj["routes"][route] = encode_volume(p, obj["grid"].with_resolution(p.shape[0]), compression=1)  # fast; the page repacks what it shows
         obj["iou"][route] = float(iou_value)
 
 
@@ -417,8 +429,8 @@ def build_compare_html(result: Mapping[str, Any], store: PredictionStore | None 
         "<table class=\"grid\"><tr><th>route</th><th>views</th><th>IoU</th><th>F-Score@1%</th><th>objects</th><th>failed poses</th>"
         f"<th>views registered</th><th>s/object</th></tr>{''.join(rows)}</table>"
     )
-    plot = f"<img src=\"data:image/png;base64,{base64.b64encode(plot_png).decode('ascii')}\" alt=\"IoU against views\" style=\"max-width: 640px\">" if plot_png else ""
-    body = [f"<h1>{_esc(title)}</h1>", f"<p>{_esc(result.get('data', ''))} [{_esc(result.get('subset', ''))}], IoU at p ≥ {thr:g}.</p>", table, plot]
+    plot = f"<img src=\"data:image/png;base64,{base64.b64encode(plot_png).decode('ascii')}\" alt=\"IoU against views\" style=\"width: 440px\">" if plot_png else ""
+    body = [f"<h1>{_esc(title)}</h1>", f"<p>{_esc(result.get('data', ''))} [{_esc(result.get('subset', ''))}], IoU at p ≥ {thr:g}.</p>", f"<div class=\"side\">{table}{plot}</div>"]
     groups: list[dict[str, Any]] = []
     if store is not None and store.objects and routes:
         n = store.views
@@ -447,10 +459,10 @@ def build_compare_html(result: Mapping[str, Any], store: PredictionStore | None 
             for role, mid, g in picks:
                 obj = store.objects[(tax, mid)]
                 gi = len(groups)
-                panels = [("ground truth", {**obj["gt"], "color": GT_COLOR, "tag": "gt"}, "")]
+                panels = [("ground truth", {**_repack(obj["gt"]), "color": GT_COLOR, "tag": "gt"}, "")]
                 for r in routes:
                     if r in obj["routes"]:
-                        panels.append((r, {**obj["routes"][r], "color": colors[r], "tag": "prediction"}, f"IoU {obj['iou'][r]:.3f}"))
+                        panels.append((r, {**_repack(obj["routes"][r]), "color": colors[r], "tag": "prediction"}, f"IoU {obj['iou'][r]:.3f}"))
                 views, divs = [], []
                 for k, (label, layer, score) in enumerate(panels):
                     el = f"v{gi}-{k}"

@@ -41,6 +41,15 @@ def find_chromium() -> str | None:
     return None
 
 
+def _fd_above(fd: int, lowest: int) -> int:
+    """A duplicate of ``fd`` numbered ``lowest`` or more (the original closed)."""
+    import fcntl
+
+    dup = fcntl.fcntl(fd, fcntl.F_DUPFD, lowest)
+    os.close(fd)
+    return dup
+
+
 class Browser:
     """Headless Chromium over the DevTools protocol on a pipe (fd 3 in, fd 4 out, NUL-framed JSON)."""
 
@@ -49,6 +58,7 @@ class Browser:
         self.profile = tempfile.mkdtemp(prefix="p2v-chromium-")
         to_browser_r, self._to_browser = os.pipe()
         self._from_browser, from_browser_w = os.pipe()
+        to_browser_r, from_browser_w = (_fd_above(fd, 10) for fd in (to_browser_r, from_browser_w))  # clear of 3 and 4
         # The browser reads the pipe at fd 3 and writes at fd 4: bash moves the ends there and execs it (dash takes only fds 0-9).
         wire = f'exec "$@" 3<&{to_browser_r} 4>&{from_browser_w} {to_browser_r}<&- {from_browser_w}>&-'
         args = [

@@ -3,7 +3,8 @@
 On the few objects shipped in ``p2v/examples/sample`` (views rendered by ``p2v render``,
 with their cameras and voxels): estimate poses with COLMAP, reconstruct one object without
 poses (1 and 3 views) and with COLMAP poses, then compare the routes on every example object
-and print the table. Meshes, previews, the table and the plot land in DIR.
+and print the table. Meshes, previews, the table and the plot land in DIR, with an
+interactive page beside each (report.html, compare.html: one offline file each).
 """
 
 from __future__ import annotations
@@ -51,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
             raise P2VError(f"demo step '{title}' failed (exit {rc})")
     report = json.loads((out / "calibrated-colmap" / "report.json").read_text())
     print(f"\nDone. Route used with COLMAP poses: {report['route']}. Look at:")
-    for rel in ("uncalibrated-1view/preview.png", "uncalibrated-3views/preview.png", "calibrated-colmap/preview.png", "compare/compare.png", "compare/compare.md"):
-        print(f"  {out / rel}")
+    for step_dir in ("uncalibrated-1view", "uncalibrated-3views", "calibrated-colmap"):
+        print(f"  {out / step_dir / 'preview.png'}    {out / step_dir / 'report.html'} (interactive)")
+    print(f"  {out / 'compare' / 'compare.png'}    {out / 'compare' / 'compare.md'}    {out / 'compare' / 'compare.html'} (interactive)")
+    print("The .html pages are single offline files: open them in any browser, or mail them.")
     return 0

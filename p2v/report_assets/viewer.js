@@ -40,8 +40,8 @@
     [[0, 0, -1], [[0, 0, 0], [0, 1, 0], [1, 1, 0], [1, 0, 0]]],
   ];
 
-  function voxelGeometry(vol, r, threshold, t, s) {
-    const q = Math.max(1, Math.round(threshold * 255));
+  function voxelGeometry(vol, r, threshold, levels, t, s) {
+    const q = Math.max(1, Math.round(threshold * levels));  // stored floor(p * levels): p >= k / levels <=> stored >= k
     const occ = (x, y, z) => x >= 0 && y >= 0 && z >= 0 && x < r && y < r && z < r && vol[(x * r + y) * r + z] >= q;
     let faces = 0;
     const cells = [];
@@ -86,7 +86,7 @@
       const mesh = new THREE.Mesh(new THREE.BufferGeometry(), mat);
       mesh.userData.rebuild = (thr) => {
         mesh.geometry.dispose();
-        mesh.geometry = voxelGeometry(vol, layer.r, thr, layer.translate, layer.scale);
+        mesh.geometry = voxelGeometry(vol, layer.r, thr, layer.levels || 255, layer.translate, layer.scale);
       };
       return mesh;
     }
@@ -207,7 +207,7 @@
         group.controls.push(ctl);
         views.push({ el, scene, light, group });
       }
-      fitGroup(group, gd.fits.object);
+      fitGroup(group, gd.fits[gd.fits.initial || 'object']);
     }
     setThreshold(threshold);
     const slider = document.getElementById('threshold');
