@@ -185,7 +185,7 @@ _CSS = """
 :root { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: #1d2330; }
 body { margin: 0; }
 #gl { position: fixed; left: 0; top: 0; z-index: 0; pointer-events: none; }
-main { position: relative; z-index: 1; max-width: 1240px; margin: 0 auto; padding: 16px 20px 40px; }
+main { position: relative; z-index: 1; max-width: 1480px; margin: 0 auto; padding: 16px 20px 40px; }
 h1 { font-size: 20px; margin: 4px 0 10px; } h2 { font-size: 16px; margin: 22px 0 8px; } h3 { font-size: 14px; margin: 14px 0 6px; }
 .view { position: relative; border: 1px solid #d6d9de; border-radius: 4px; cursor: grab; }
 .view .tag { position: absolute; left: 6px; top: 4px; font-size: 12px; color: #333; pointer-events: none; }

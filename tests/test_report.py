@@ -146,6 +146,16 @@ class Browser:
         time.sleep(0.3)
         return status
 
+    def drag(self, x0: float, y0: float, x1: float, y1: float, steps: int = 8) -> None:
+        """A left-button drag, as a user turns a view."""
+        self.page("Input.dispatchMouseEvent", type="mouseMoved", x=x0, y=y0)
+        self.page("Input.dispatchMouseEvent", type="mousePressed", x=x0, y=y0, button="left", buttons=1, clickCount=1)
+        for k in range(1, steps + 1):
+            x, y = x0 + (x1 - x0) * k / steps, y0 + (y1 - y0) * k / steps
+            self.page("Input.dispatchMouseEvent", type="mouseMoved", x=x, y=y, button="left", buttons=1)
+        self.page("Input.dispatchMouseEvent", type="mouseReleased", x=x1, y=y1, button="left", buttons=0, clickCount=1)
+        time.sleep(0.4)
+
     def requests(self) -> list[str]:
         return [e["params"]["request"]["url"] for e in self.events if e.get("method") == "Network.requestWillBeSent"]
 
@@ -252,6 +262,21 @@ def test_pages_are_self_contained(pages):
     assert report["report_html_seconds"] < 10
 
 
+def test_report_says_why_the_route_was_taken():
+    """The fallback reason and the registered views are on the page, escaped as text."""
+    from p2v.grid import DEFAULT_GRID
+    from p2v.report import build_report_html
+
+    prob = np.zeros((32, 32, 32), np.float32)
+    prob[10:20, 10:20, 10:20] = 0.8
+    report = {"route": "uncalibrated (fallback)", "fallback_reason": "structure from motion registered 1 of 2 views <need 2>", "images": ["a.png", "b.png"]}
+    text = build_report_html(report, [np.zeros((40, 40, 4), np.uint8)] * 2, prob, DEFAULT_GRID)
+    assert "Fell back to the uncalibrated route" in text and "registered 1 of 2 views &lt;need 2&gt;" in text
+    assert "<need 2>" not in text
+    with pytest.raises(ValueError, match="cubic"):
+        build_report_html(report, [], np.zeros((4, 4, 5)), DEFAULT_GRID)
+
+
 def test_compare_picks_best_median_worst():
     from p2v.report import PredictionStore, select_objects
 
@@ -283,6 +308,30 @@ def test_pages_render_in_chromium_without_requests(pages, browser):
         assert rects, name
         fractions = [object_fraction(shot, r) for r in rects]
         assert min(fractions) > 0.01, (name, fractions)  # every visible view shows its object
+
+
+def _crop(shot: np.ndarray, r: dict) -> np.ndarray:
+    return shot[int(r["top"]) + 2 : int(r["bottom"]) - 2, int(r["left"]) + 2 : int(r["right"]) - 2].astype(np.int32)
+
+
+def test_compare_views_turn_together_and_threshold_slider(pages, browser):
+    """Dragging in the ground-truth view turns every view of its row; the slider grows or
+    shrinks the predictions, not the ground truth."""
+    browser.open(pages["compare"])
+    browser.scroll_to_first_view()
+    rects = browser.view_rects()[:3]  # ground truth, uncalibrated, calibrated-gt of the first object
+    before = browser.screenshot()
+    gt = rects[0]
+    cx, cy = (gt["left"] + gt["right"]) / 2, (gt["top"] + gt["bottom"]) / 2
+    browser.drag(cx - 50, cy, cx + 50, cy + 20)
+    turned = browser.screenshot()
+    for r in rects:
+        assert np.abs(_crop(turned, r) - _crop(before, r)).max(-1).mean() > 1.0, r  # every view of the row changed
+    browser.evaluate("const s = document.getElementById('threshold'); s.value = '0.05'; s.dispatchEvent(new Event('input')); true")
+    time.sleep(0.4)
+    low = browser.screenshot()
+    assert np.array_equal(_crop(low, rects[0]), _crop(turned, rects[0]))  # ground truth is binary
+    assert object_fraction(low, rects[1]) > object_fraction(turned, rects[1])  # more voxels at p >= 0.05
 
 
 def test_blank_view_is_detected(browser, tmp_path):
