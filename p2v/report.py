@@ -200,7 +200,6 @@ table.grid th, table.grid td { border-bottom: 1px solid #e3e5e8; padding: 3px 9p
 .side { display: flex; flex-wrap: wrap; gap: 16px; align-items: flex-start; }
 .row { display: flex; gap: 8px; flex-wrap: wrap; } .row .view { width: 220px; height: 220px; }
 .muted { color: #667; font-size: 12px; } pre { background: #f6f7f9; padding: 8px; overflow: auto; max-height: 360px; font-size: 12px; }
-.no-webgl-note { display: none; color: #b00; } body.no-webgl .no-webgl-note { display: block; }
 """
 
 
@@ -210,7 +209,7 @@ def _page(title: str, body: str, data: Mapping[str, Any]) -> str:
         "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
         "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n"
         "<meta http-equiv=\"Content-Security-Policy\" content=\"default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; img-src data:\">\n"
-        f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n<canvas id=\"gl\"></canvas>\n<main>\n{body}\n"
+        f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n<canvas id=\"gl\"></canvas>\n<main>\n<p id=\"viewer-error\" style=\"display: none; color: #b00\"></p>\n{body}\n"
         "<p class=\"muted\">Drag to turn, wheel to zoom, right-drag to pan. One offline file: three.js r147 (MIT) and all data are inline; "
         "the page makes no request.</p>\n</main>\n"
         f"<script type=\"application/json\" id=\"p2v-data\">{payload}</script>\n{_scripts()}\n</body>\n</html>\n"
@@ -333,7 +332,6 @@ def build_report_html(
     body = (
         f"<h1>{_esc(title)}</h1>\n{why}\n<table class=\"facts\">{fact_rows}</table>\n"
         f"<div class=\"controls\">{' '.join(toggles)}</div>\n"
-        "<p class=\"no-webgl-note\">WebGL is not available in this browser, so the 3D view is off.</p>\n"
         "<div class=\"view\" id=\"v-main\" style=\"height: 560px\"></div>\n"
         f"<h2>Input views{more}</h2>\n<div class=\"inputs\">{figs}</div>\n"
         f"<details><summary>report.json</summary><pre>{_esc(json.dumps(report, indent=2, default=str))}</pre></details>\n"
@@ -451,7 +449,6 @@ def build_compare_html(result: Mapping[str, Any], store: PredictionStore | None 
             f"<h2>Objects at {n} view(s): ground truth and each route</h2>"
             f"<p>Per category the objects with the best, median and worst gap {_esc(gap)}. The views of a row turn together.</p>"
             f"<div class=\"controls\">{_threshold_slider(thr, 'predictions at p ≥')}</div>"
-            "<p class=\"no-webgl-note\">WebGL is not available in this browser, so the 3D views are off.</p>"
         )
         colors = {r: ROUTE_COLORS[k % len(ROUTE_COLORS)] for k, r in enumerate(routes)}
         for tax, picks in select_objects(store, routes).items():

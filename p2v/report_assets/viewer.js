@@ -174,12 +174,7 @@
     const data = JSON.parse(document.getElementById('p2v-data').textContent);
     threshold = data.threshold ?? 0.3;
     const canvas = document.getElementById('gl');
-    try {
-      renderer = new THREE.WebGLRenderer({ canvas, antialias: true, alpha: true });
-    } catch (e) {
-      document.body.classList.add('no-webgl');
-      throw e;
-    }
+    renderer = new THREE.WebGLRenderer({ canvas, antialias: true, alpha: true });  // throws without WebGL: the page says so
     renderer.setPixelRatio(window.devicePixelRatio || 1);
     renderer.setClearColor(0xffffff, 0);
     for (const gd of data.groups) {
@@ -229,5 +224,10 @@
     status.ready = true;
   }
 
-  main().catch((e) => { status.error = String((e && e.stack) || e); status.ready = true; });
+  main().catch((e) => {
+    status.error = String((e && e.stack) || e);
+    status.ready = true;
+    const note = document.getElementById('viewer-error');
+    if (note) { note.textContent = 'The 3D view could not start in this browser: ' + String((e && e.message) || e); note.style.display = 'block'; }
+  });
 })();
