@@ -235,12 +235,12 @@ def _threshold_slider(threshold: float, label: str = "voxels at p ≥") -> str:
 def build_report_html(
     report: Mapping[str, Any],
     images: Sequence[np.ndarray],
-    prob,
+    prob: Any,
     placement: GridPlacement,
     threshold: float = 0.3,
-    mesh=None,
-    cameras=None,
-    points=None,
+    mesh: Any = None,
+    cameras: Any = None,
+    points: np.ndarray | None = None,
     image_names: Sequence[str] | None = None,
     max_images: int = 24,
 ) -> str:
@@ -282,6 +282,8 @@ def build_report_html(
         fits["all"] = fits["object"]
 
     facts = [("route", route)]
+    if isinstance(report.get("poses"), str):
+        facts.append(("poses", report["poses"]))
     if report.get("model"):
         facts.append(("model", report["model"]))
     used, dropped = report.get("views_used"), report.get("dropped")
@@ -301,9 +303,11 @@ def build_report_html(
     if isinstance(report.get("seconds"), (int, float)):
         facts.append(("reconstruction (s)", f"{report['seconds']:.2f}"))
     facts.append(("grid", f"{placement.resolution}³, {int(occupied.sum())} voxels at p ≥ {threshold:g}"))
-    if report.get("fallback_reason"):
-        why = f"<div class=\"why fallback\"><b>Fell back to the uncalibrated route (Pix2Vox++):</b> {_esc(report['fallback_reason'])}</div>"
-    elif route.startswith("calibrated"):
+    calibrated = route.startswith("calibrated")
+    reason = report.get("fallback_reason") or (None if calibrated else report.get("pose_reason"))
+    if reason:
+        why = f"<div class=\"why fallback\"><b>Fell back to the uncalibrated route (Pix2Vox++):</b> {_esc(reason)}</div>"
+    elif calibrated:
         why = "<div class=\"why\"><b>Calibrated route (LSM-Ctx-Fusion):</b> the views were unprojected into the grid with their cameras" + (
             ", which are drawn in red with the sparse points in the scene." if has_cams else ".") + "</div>"
     else:
@@ -340,10 +344,10 @@ def build_report_html(
     return _page(title, body, data)
 
 
-def write_report_html(path: str | os.PathLike, *args, **kwargs) -> Path:
-    """:func:`build_report_html` written atomically to ``path``."""
+def write_report_html(path: str | os.PathLike, report: Mapping[str, Any], images: Sequence[np.ndarray], prob, placement: GridPlacement, *args: Any, **kwargs: Any) -> Path:
+    """:func:`build_report_html` (same arguments after ``path``) written atomically to ``path``."""
     path = Path(path)
-    write_text(path, build_report_html(*args, **kwargs))
+    write_text(path, build_report_html(report, images, prob, placement, *args, **kwargs))
     return path
 
 
