@@ -1,0 +1,384 @@
+"""Poses from the shape prior: the uncalibrated route's reconstruction posed against each view's mask.
+
+:mod:`calib.shape_poses` does the geometry (it knows nothing of networks); this module feeds
+it: the masks of the network's input views (alpha cropped and resized exactly as the images
+were) and the intrinsics of those views, and it merges COLMAP's poses with the shape prior's
+where COLMAP registered only some views.
+
+The focal length of user photos is unknown: the network input views are given the focal of
+the R2N2 test inputs (Blender's 35 mm lens, a 128-pixel centre crop of a 137-pixel render
+resized to 224), which is what the calibrated route was trained with; the distance then comes
+out of the silhouette size, so only the perspective strength is assumed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from dataclasses import field as dataclass_field
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from calib.cameras import Cameras, r2n2_intrinsics
+from calib.shape_poses import ShapePoseOptions, ShapePoseResult, estimate_shape_poses
+from p2v.grid import GridPlacement
+
+R2N2_TEST_CROP = 128 / 137  # the official centre crop of a 137² render
+
+
+def input_intrinsics(size: int = 224) -> torch.Tensor:
+    """``(3, 3)`` K of a network input view (``size²``) made from an R2N2 render by the test crop."""
+    K = r2n2_intrinsics(137)
+    K[0, 2] -= (137 - 128) // 2
+    K[1, 2] -= (137 - 128) // 2
+    K[:2] *= size / 128
+    return torch.tensor(K, dtype=torch.float32)
+
+
+def crop_masks(alphas: Sequence[np.ndarray], boxes: Sequence[tuple[int, int, int, int]], size: int = 224) -> torch.Tensor:
+    """Alpha/masks ``(H_i, W_i)`` uint8 cropped by ``(left, top, width, height)`` (zeros outside) and resized → ``(V, size, size)`` in [0, 1]."""
+    out = []
+    for a, (left, top, w, h) in zip(alphas, boxes):
+        a = np.asarray(a, dtype=np.float32) / (255.0 if np.asarray(a).dtype == np.uint8 else 1.0)
+        crop = np.zeros((h, w), np.float32)
+        y0, x0 = max(0, top), max(0, left)
+        y1, x1 = min(a.shape[0], top + h), min(a.shape[1], left + w)
+        if y1 > y0 and x1 > x0:
+            crop[y0 - top : y1 - top, x0 - left : x1 - left] = a[y0:y1, x0:x1]
+        interp = cv2.INTER_AREA if w > size else cv2.INTER_LINEAR
+        out.append(cv2.resize(crop, (size, size), interpolation=interp))
+    return torch.from_numpy(np.stack(out))
+
+
+def shape_poses(
+    probabilities: np.ndarray | torch.Tensor,
+    placement: GridPlacement,
+    masks: torch.Tensor,
+    K: torch.Tensor | None = None,
+    options: ShapePoseOptions | None = None,
+    names: Sequence[str] | None = None,
+) -> ShapePoseResult:
+    """Cameras of the network input views ``masks (V, S, S)`` in the reconstruction's frame.
+
+    ``K`` defaults to :func:`input_intrinsics` of the masks' size.
+    """
+    if K is None:
+        K = input_intrinsics(masks.shape[-1])
+    return estimate_shape_poses(torch.as_tensor(probabilities), placement, masks, K, options, names)
+
+
+def _sim3_from_rotations(R_colmap: np.ndarray, R_shape: np.ndarray, C_colmap: np.ndarray, C_shape: np.ndarray, max_deg: float) -> tuple[Any, list[int]]:
+    """Sim(3) COLMAP world → shape frame, robust to the shape prior's wrong views.
+
+    Each view proposes the world rotation ``R_shapeᵀ R_colmap``; the proposal closest to the
+    others (the medoid) picks the inliers within ``max_deg`` of it, whose proposals are averaged
+    (chordal mean); scale and translation then fit the inliers' camera centres.
+    """
+    from calib.align import Sim3, _rotation_angle_deg
+
+    prop = np.swapaxes(R_shape, -1, -2) @ R_colmap  # (N, 3, 3)
+    n = len(prop)
+    dist = np.stack([_rotation_angle_deg(prop, np.repeat(prop[k : k + 1], n, 0)) for k in range(n)])
+    medoid = int(np.argmin(np.median(dist, axis=1)))
+    inliers = [k for k in range(n) if dist[medoid, k] <= max_deg]
+    U, _, Vt = np.linalg.svd(prop[inliers].sum(0))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    a = C_colmap[inliers] @ R.T
+    b = C_shape[inliers]
+    am, bm = a.mean(0), b.mean(0)
+    s = float(((a - am) * (b - bm)).sum() / max(((a - am) ** 2).sum(), 1e-12))
+    return Sim3(max(s, 1e-9), R, bm - max(s, 1e-9) * am), inliers
+
+
+def merge_colmap_and_shape(colmap: Cameras, colmap_index: Sequence[int], shape: ShapePoseResult, max_deg: float = 20.0) -> tuple[Cameras, dict]:
+    """COLMAP's cameras brought into the shape's frame; the views COLMAP dropped keep the shape prior's.
+
+    The Sim(3) from COLMAP's world to the shape frame comes from the views both posed
+    (:func:`_sim3_from_rotations`: rotation from the camera rotations, robust to views the shape
+    prior got wrong, e.g. by a half turn; scale and translation from the centres). Views COLMAP
+    registered keep COLMAP's (more accurate) pose. ``colmap`` are cameras of the same pixels as
+    ``shape.cameras`` (already cropped and resized) for the views ``colmap_index``.
+
+    Returns:
+        ``(cameras (V,), report)`` with the similarity, the views that agreed, the rotation and
+        centre disagreement of the two sources after alignment, and each view's source.
+
+    Raises:
+        ValueError: fewer than 3 views posed by both, or fewer than 2 of them agreeing.
+    """
+    from calib.align import _rotation_angle_deg
+
+    idx = [int(i) for i in colmap_index]
+    both = [k for k, i in enumerate(idx) if bool(shape.ok[i])]
+    if len(both) < 3:
+        raise ValueError(f"merging needs 3 views posed by both COLMAP and the shape prior, got {len(both)}")
+    sel = torch.tensor([idx[k] for k in both])
+    cb = colmap[torch.tensor(both)].to(torch.float64)
+    ref = shape.cameras[sel].to(torch.float64)
+    sim, inl = _sim3_from_rotations(cb.R.numpy(), ref.R.numpy(), cb.centers.numpy(), ref.centers.numpy(), max_deg)
+    if len(inl) < 2:
+        raise ValueError(f"only {len(inl)} of {len(both)} views agree between COLMAP and the shape prior")
+    aligned = sim.apply_cameras(colmap.to(torch.float64))
+    a_both = aligned[torch.tensor(both)]
+    rot = _rotation_angle_deg(a_both.R.numpy(), ref.R.numpy())
+    cen = 100 * np.linalg.norm(a_both.centers.numpy() - ref.centers.numpy(), axis=1) / np.linalg.norm(ref.centers.numpy(), axis=1)
+    K, R, t = shape.cameras.K.clone(), shape.cameras.R.clone(), shape.cameras.t.clone()
+    aligned = aligned.to(torch.float32)
+    for k, i in enumerate(idx):
+        R[i], t[i], K[i] = aligned.R[k], aligned.t[k], colmap.K[k].float()
+    source = ["shape"] * len(shape.cameras)
+    for i in idx:
+        source[i] = "colmap"
+    report = {
+        "sim3_colmap_to_shape": sim.to_dict(),
+        "views_compared": len(both),
+        "views_agreeing": len(inl),
+        "median_rotation_disagreement_deg": float(np.median(rot)),
+        "median_center_disagreement_pct": float(np.median(cen)),
+        "source": source,
+    }
+    return Cameras(K, R, t, shape.cameras.size.clone()), report
+
+
+def view_masks(rgba_list: Sequence[np.ndarray], info: dict, size: int = 224) -> torch.Tensor:
+    """Masks ``(V, size, size)`` of the views :func:`p2v.data.folder.prepare_views` made, from its ``info``.
+
+    The alpha of each view is recomputed with the mask mode that view used and cropped by its
+    crop box, so mask and network input share their pixels. A view without a mask (mode
+    ``none``) has no silhouette to align: :class:`calib.shape_poses.ShapePoseError`.
+    """
+    from calib.shape_poses import ShapePoseError
+    from p2v.data.folder import compute_alpha
+
+    alphas, boxes = [], []
+    for rgba, v in zip(rgba_list, info["views"]):
+        if v["mask_mode"] == "none":
+            raise ShapePoseError(f"{v['name']} has no object mask (no transparency, no uniform background): the shape prior needs silhouettes (try --mask grabcut)")
+        alpha, _ = compute_alpha(rgba, v["mask_mode"], v["name"])
+        alphas.append(alpha)
+        boxes.append(tuple(int(x) for x in v["crop"]))
+    return crop_masks(alphas, boxes, size)
+
+
+def to_image_cameras(cams: Cameras, info: dict, image_sizes: Sequence[tuple[int, int]]) -> Cameras:
+    """Cameras of the network input views (``info`` of ``prepare_views``) → cameras of the original images ``(W, H)``."""
+    out = []
+    for i, v in enumerate(info["views"]):
+        left, top, side, _ = (float(x) for x in v["crop"])
+        c = cams[i : i + 1].resized(int(side), int(side)).cropped(-left, -top, *image_sizes[i])
+        out.append(c)
+    return Cameras.stack([c[0] for c in out])
+
+
+def to_input_cameras(cams: Cameras, info: dict, size: int = 224) -> Cameras:
+    """Cameras of the original images → cameras of the network input views (the crop and resize of ``prepare_views``)."""
+    c = torch.tensor([v["crop"] for v in info["views"]], dtype=cams.K.dtype)
+    return cams.cropped(c[:, 0], c[:, 1], c[:, 2], c[:, 3]).resized(size, size)
+
+
+def _colmap_usable(result, min_views: int = 3) -> tuple[bool, str]:
+    """Whether a COLMAP result may be used by ``--poses auto``, and why not."""
+    n = len(result.registered)
+    check = result.report.get("check") or {}
+    if n < min_views:
+        return False, f"COLMAP registered {n} of {n + len(result.dropped)} views (needs {min_views})"
+    if check and not check.get("passed", True):
+        return False, "the COLMAP model failed its epipolar check"
+    return True, f"COLMAP registered {n} of {n + len(result.dropped)} views and passed its check"
+
+
+@dataclass
+class PoseChoice:
+    """The poses ``--poses shape|auto`` settled on.
+
+    Attributes:
+        branch: ``"colmap+shape"``, ``"colmap"``, ``"shape"`` or ``"none"``.
+        keep: indices of the views with a camera.
+        cameras: their cameras ``(len(keep),)`` in the network input views' pixels, grid frame.
+        reasons: why this branch, in the order the sources were tried.
+        sim: COLMAP world → grid frame (None without COLMAP); points: COLMAP's sparse points.
+        report: ``pose_estimation`` (COLMAP), ``shape_poses``, ``pose_merge`` entries.
+    """
+
+    branch: str
+    keep: list[int]
+    cameras: Cameras | None
+    reasons: list[str]
+    sim: Any = None
+    points: np.ndarray | None = None
+    report: dict = dataclass_field(default_factory=dict)
+
+
+def choose_poses(
+    method: str,
+    image_paths: Sequence,
+    rgba: Sequence[np.ndarray],
+    info: dict,
+    shape_volume: Any,
+    out,
+    options: ShapePoseOptions | None = None,
+    colmap_options: Any = None,
+) -> PoseChoice:
+    """COLMAP (``auto`` only), then the shape prior: the first that poses enough views.
+
+    ``auto``: COLMAP if it registers ≥ 3 views and passes its check, brought into the shape
+    frame by a Sim(3) with the views it dropped posed by the shape prior
+    (:func:`merge_colmap_and_shape`); without a usable shape prior COLMAP's views alone in the
+    reference-free frame (:func:`calib.align.normalize_frame`). Else (and for ``shape``) the
+    shape prior's views, if it posed at least 2. Else branch ``"none"``.
+
+    Args:
+        info: ``prepare_views``'s info for ``rgba``; shape_volume: the uncalibrated
+            :class:`p2v.reconstruct.Reconstruction` of the same views.
+    """
+    import time
+    from pathlib import Path
+
+    from calib.align import Sim3, normalize_frame
+    from calib.colmap import ColmapOptions, PoseEstimationError, estimate_poses
+    from calib.shape_poses import ShapePoseError
+    from p2v.errors import P2VError
+
+    if method not in ("shape", "auto"):
+        raise P2VError(f"pose method must be 'shape' or 'auto', got {method!r}")
+    names = [Path(p).name for p in image_paths]
+    report: dict = {}
+    reasons: list[str] = []
+    colmap = None
+    if method == "auto":
+        t0 = time.perf_counter()
+        try:
+            colmap = estimate_poses(list(image_paths), Path(out) / "colmap", colmap_options or ColmapOptions())
+            report["pose_estimation"] = {**colmap.report, "seconds": time.perf_counter() - t0}
+            usable, why = _colmap_usable(colmap)
+        except PoseEstimationError as e:
+            usable, why = False, f"COLMAP failed ({e})"
+        reasons.append(why)
+        if not usable:
+            colmap = None
+
+    shape = None
+    t0 = time.perf_counter()
+    try:
+        masks = view_masks(rgba, info)
+        shape = shape_poses(shape_volume.probabilities, shape_volume.placement, masks, options=options, names=names)
+        report["shape_poses"] = {**shape.report, "seconds": time.perf_counter() - t0}
+        if int(shape.ok.sum()) < 2:
+            reasons.append(f"the shape prior posed {int(shape.ok.sum())} of {len(names)} views (needs 2)")
+            shape = None
+    except ShapePoseError as e:
+        reasons.append(f"the shape prior failed ({e})")
+        report["shape_poses"] = {"error": str(e)}
+
+    if colmap is not None:
+        index = [names.index(n) for n in colmap.registered]
+        sub = {"views": [info["views"][i] for i in index]}
+        if shape is not None:
+            try:
+                merged, merge_report = merge_colmap_and_shape(to_input_cameras(colmap.cameras, sub), index, shape)
+                keep = [i for i in range(len(names)) if i in index or bool(shape.ok[i])]
+                report["pose_merge"] = merge_report
+                d = merge_report["sim3_colmap_to_shape"]
+                sim = Sim3(d["s"], np.asarray(d["R"]), np.asarray(d["t"]))
+                reasons.append(f"merged with the shape prior's poses ({len(keep) - len(index)} view(s) COLMAP dropped)")
+                return PoseChoice("colmap+shape", keep, merged[torch.tensor(keep)], reasons, sim, colmap.points, report)
+            except ValueError as e:
+                reasons.append(f"COLMAP not merged with the shape prior ({e})")
+        cams, sim = normalize_frame(colmap.cameras, colmap.points)
+        return PoseChoice("colmap", index, to_input_cameras(cams, sub), reasons, sim, colmap.points, report)
+    if shape is not None:
+        keep = [i for i in range(len(names)) if bool(shape.ok[i])]
+        return PoseChoice("shape", keep, shape.cameras[torch.tensor(keep)], reasons, None, None, report)
+    return PoseChoice("none", [], None, reasons, None, None, report)
+
+
+def reconstruct_with_pose_prior(
+    method: str,
+    image_paths: Sequence,
+    rgba: Sequence[np.ndarray],
+    out,
+    report: dict,
+    model: str | None = None,
+    lsm_model: str | None = None,
+    mask_mode: str = "auto",
+    chunk: int = 16,
+    bf16: bool = True,
+    options: ShapePoseOptions | None = None,
+    colmap_options: Any = None,
+):
+    """``p2v reconstruct --poses shape|auto``: choose the poses (:func:`choose_poses`), run the route they allow.
+
+    The uncalibrated reconstruction is made first (the shape prior needs it, and it is the
+    result where no poses are found). ``report`` gets ``route``, ``poses`` (the branch),
+    ``pose_reason`` and the pose sources' reports.
+
+    Returns:
+        ``(reconstruction, info, sim, points, cameras)``: ``info`` of ``prepare_views``; ``sim``
+        the similarity COLMAP world → grid frame and ``points`` COLMAP's sparse points (None
+        without COLMAP), for the outputs in COLMAP's frame; ``cameras`` of the views used, in
+        the original images' pixels and the grid frame (None on the uncalibrated fallback).
+    """
+    from pathlib import Path
+
+    from p2v.checkpoint import load_checkpoint, resolve_model
+    from p2v.data.folder import prepare_views
+    from p2v.reconstruct import reconstruct_calibrated, reconstruct_uncalibrated
+
+    names = [Path(p).name for p in image_paths]
+    views, _, info = prepare_views(rgba, None, mask_mode=mask_mode, names=names)
+    net, meta = load_checkpoint(resolve_model(model, "uncalibrated"))
+    uncal = reconstruct_uncalibrated(net, views, chunk=chunk, bf16=bf16)
+    report["uncalibrated_model"] = meta.get("name", str(model or "bundled"))
+    choice = choose_poses(method, image_paths, rgba, info, uncal, out, options, colmap_options)
+    report.update(choice.report)
+    reason = "; ".join(choice.reasons) if choice.reasons else "poses from the shape prior, as asked"
+    if choice.branch == "none":
+        report.update(route="uncalibrated (fallback)", poses="none", pose_reason=reason, fallback_reason=reason)
+        return uncal, info, None, None, None
+    if choice.sim is not None:
+        report["similarity_colmap_to_grid"] = choice.sim.matrix().tolist()
+    keep = choice.keep
+    lsm, lmeta = load_checkpoint(resolve_model(lsm_model, "calibrated"))
+    recon = reconstruct_calibrated(lsm, views[torch.tensor(keep)], choice.cameras, bf16=bf16)
+    report.update(
+        route="calibrated",
+        poses=choice.branch,
+        pose_reason=reason,
+        model=lmeta.get("name", str(lsm_model or "bundled")),
+        views_used=[names[i] for i in keep],
+        dropped=[n for i, n in enumerate(names) if i not in keep],
+    )
+    shown = to_image_cameras(choice.cameras, {"views": [info["views"][i] for i in keep]}, [(rgba[i].shape[1], rgba[i].shape[0]) for i in keep])
+    return recon, info, choice.sim, choice.points, shown
+
+
+def poses_for_images(method: str, image_paths: Sequence, out, model: str | None = None, mask_mode: str = "auto", options: ShapePoseOptions | None = None, colmap_options: Any = None):
+    """``p2v poses --method shape|auto``: cameras of the images ``(len(names),)`` in their own pixels, the grid frame.
+
+    Returns:
+        ``(cameras, names, report)`` for the views that got a camera; raises
+        :class:`calib.shape_poses.ShapePoseError` when no source posed the views.
+    """
+    from pathlib import Path
+
+    from calib.shape_poses import ShapePoseError
+    from p2v.checkpoint import load_checkpoint, resolve_model
+    from p2v.data.folder import prepare_views
+    from p2v.data.images import load_image
+    from p2v.reconstruct import reconstruct_uncalibrated
+
+    rgba = [load_image(p) for p in image_paths]
+    names = [Path(p).name for p in image_paths]
+    views, _, info = prepare_views(rgba, None, mask_mode=mask_mode, names=names)
+    net, _ = load_checkpoint(resolve_model(model, "uncalibrated"))
+    uncal = reconstruct_uncalibrated(net, views)
+    choice = choose_poses(method, image_paths, rgba, info, uncal, out, options, colmap_options)
+    if choice.branch == "none":
+        raise ShapePoseError("; ".join(choice.reasons))
+    keep = choice.keep
+    cams = to_image_cameras(choice.cameras, {"views": [info["views"][i] for i in keep]}, [(rgba[i].shape[1], rgba[i].shape[0]) for i in keep])
+    report = {**choice.report, "method": method, "poses": choice.branch, "pose_reason": "; ".join(choice.reasons), "registered": [names[i] for i in keep], "dropped": [n for i, n in enumerate(names) if i not in keep]}
+    return cams, [names[i] for i in keep], report
