@@ -1,4 +1,4 @@
-"""``p2v poses IMAGE_OR_DIR... --out DIR``: camera poses of an object's views by COLMAP."""
+"""``p2v poses IMAGE_OR_DIR... --out DIR``: camera poses of an object's views by COLMAP, the shape prior, or both."""
 
 from __future__ import annotations
 
@@ -16,6 +16,12 @@ def register(subparsers) -> None:
     )
     p.add_argument("images", nargs="+", metavar="IMAGE_OR_DIR", help="image files or folders of images (RGBA: the alpha channel masks the features)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--method", default="colmap", choices=["colmap", "shape", "auto"],
+                   help="colmap: structure from motion; shape: align each view's silhouette to the uncalibrated reconstruction (object frame, "
+                   "needs masks); auto: COLMAP if it registers >= 3 views and passes its check (merged with the shape prior for the views "
+                   "it dropped), else shape (default: %(default)s)")
+    p.add_argument("--model", help="uncalibrated checkpoint for --method shape/auto (default: bundled Pix2Vox++/F)")
+    p.add_argument("--mask", choices=["auto", "alpha", "uniform", "grabcut"], default="auto", help="masks for --method shape/auto (default: %(default)s)")
     p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL"], help="model of the shared camera when intrinsics are unknown (default: %(default)s)")
     p.add_argument("--intrinsics", metavar="CAMERAS_JSON", help="known intrinsics: a cameras.json whose first camera's K and size are used (and kept fixed)")
     p.add_argument("--no-masks", action="store_true", help="ignore the alpha channel (extract features everywhere)")
@@ -41,6 +47,39 @@ def _match_reference(est, names: list[str], ref, ref_names: list[str], path: str
     return ref[torch.tensor([index[Path(n).stem] for n in names], dtype=torch.long)]
 
 
+def _run_shape(args: argparse.Namespace, images: list) -> int:
+    """``--method shape|auto``: cameras in the object's frame (p2v.pose_prior), written as cameras.json + report.json."""
+    from pathlib import Path
+
+    import torch
+
+    from calib.align import align_cameras
+    from calib.conversions import read_cameras_json, write_cameras_json
+    from p2v.io import write_json
+    from p2v.pose_prior import poses_for_images
+
+    cams, names, report = poses_for_images(args.method, images, Path(args.out), model=args.model, mask_mode=args.mask)
+    out = Path(args.out)
+    write_cameras_json(out / "cameras.json", cams, names)
+    if args.reference:
+        ref, ref_names = read_cameras_json(args.reference, dtype=torch.float64)
+        ref_sel = _match_reference(cams, names, ref, ref_names, args.reference)
+        from calib.align import _rotation_angle_deg
+
+        # Both in the object frame: errors without alignment; also after a Sim(3) where 3 views allow it.
+        rot = _rotation_angle_deg(cams.R.double().numpy(), ref_sel.R.numpy())
+        report["evaluation"] = {"rotation_deg": rot.tolist(), "median_rotation_deg": float(torch.tensor(rot).median())}
+        if len(names) >= 3:
+            report["evaluation"]["after_sim3"] = {k: v for k, v in align_cameras(cams.to(torch.float64), ref_sel)[2].items() if k.startswith("median")}
+        print(f"rotation error against the reference (object frame): median {report['evaluation']['median_rotation_deg']:.2f}°")
+    write_json(out / "report.json", report)
+    amb = (report.get("shape_poses") or {}).get("views_ambiguous", 0)
+    print(f"{report['poses']} poses for {len(names)} of {len(images)} views ({report['pose_reason'] or 'shape prior'})"
+          f"{f'; {amb} view(s) ambiguous (see report.json)' if amb else ''}")
+    print(f"wrote {out}/cameras.json, report.json")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -53,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
     from p2v.io import write_json
 
     images = collect_images(args.images)
+    if args.method != "colmap":
+        return _run_shape(args, images)
     options = ColmapOptions(camera_model=args.camera_model, use_masks=not args.no_masks, seed=args.seed, verbose=args.verbose or None)
     if args.max_features is not None:
         if args.max_features < 1:

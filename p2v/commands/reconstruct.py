@@ -10,6 +10,9 @@ similarity used. If COLMAP registers fewer than two views the command says so an
 to the uncalibrated route; ``report.json`` records which route produced the result and why.
 ``report.html`` shows it all in one offline page: inputs, the result to turn around, the route
 and why, and the cameras and sparse points when there are poses.
+``--poses shape`` poses the views against the uncalibrated reconstruction's silhouettes (no
+COLMAP; masks needed); ``--poses auto`` tries COLMAP, then the shape prior, then keeps the
+uncalibrated result (``poses`` and ``pose_reason`` in the report).
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--model", help="uncalibrated checkpoint (default: bundled Pix2Vox++/F 32³)")
     p.add_argument("--lsm-model", help="calibrated checkpoint (default: bundled LSM-Ctx-Fusion 32³)")
-    p.add_argument("--poses", help="cameras.json | transforms.json | 'colmap' | COLMAP model folder: use the calibrated route")
+    p.add_argument("--poses", help="cameras.json | transforms.json | 'colmap' | COLMAP model folder | 'shape' (poses from the uncalibrated "
+                   "reconstruction's silhouettes) | 'auto' (COLMAP if it registers >= 3 views and passes its check, else 'shape', else uncalibrated): use the calibrated route")
     p.add_argument("--mask", choices=["auto", "alpha", "uniform", "grabcut", "none"], default="auto", help="how to separate object and background")
     p.add_argument("--threshold", type=float, default=0.3, help="occupancy threshold for binvox and mesh")
     p.add_argument("--formats", default="obj,ply,glb", help="mesh formats to write")
@@ -72,7 +76,7 @@ def _poses_from_source(source: str, image_paths: list[Path], rgba: list, out: Pa
         stems = [Path(c).stem for c in cam_names]
         order = [cam_names.index(n) if n in cam_names else stems.index(Path(n).stem) for n in names]
         return cams[order], names, None, "file"
-    raise P2VError("--poses must be a cameras/transforms JSON file, 'colmap', or a COLMAP model folder", source)
+    raise P2VError("--poses must be a cameras/transforms JSON file, 'colmap', 'shape', 'auto', or a COLMAP model folder", source)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -100,7 +104,15 @@ def run(args: argparse.Namespace) -> int:
     sim = None
     points = None
     shown_cams = None  # cameras drawn in report.html (object frame)
-    if args.poses:
+    if args.poses in ("shape", "auto"):
+        from p2v.pose_prior import reconstruct_with_pose_prior
+
+        recon, info, sim, points, shown_cams = reconstruct_with_pose_prior(
+            args.poses, paths, rgba, out, report, model=args.model, lsm_model=args.lsm_model, mask_mode=args.mask, chunk=args.chunk, bf16=not args.fp32
+        )
+        if report["route"] != "calibrated":
+            print(f"p2v reconstruct: no poses ({report['pose_reason']}); the uncalibrated route's result is kept", file=sys.stderr)
+    elif args.poses:
         from calib.align import normalize_frame
         from calib.colmap import PoseEstimationError
 
