@@ -11,6 +11,13 @@ Routes:
   reference-free normalisation (what real use can do); the prediction is then resampled into
   the data set's frame for scoring through the similarity between the two camera sets.
 
+* ``calibrated-shape``: LSM-Ctx-Fusion with poses from the shape prior: the uncalibrated
+  prediction from the same n views posed against their alpha masks (``p2v.pose_prior``,
+  R2N2's camera distribution as the prior), in the object frame, no alignment to the reference.
+* ``calibrated-auto``: what ``--poses auto`` does: COLMAP where it registers ≥ 3 of the n
+  views and passes its check, merged into the shape frame; else the shape prior; else the
+  uncalibrated route (counted in ``failed_poses``). ``pose_branches`` counts the branches.
+
 When COLMAP registers fewer than three of the n views (always at n = 1 and 2: the Sim(3)
 alignment and the scoring similarity need three camera centres), the object is counted
 in ``failed_poses`` and scored by the fallback, the uncalibrated route, never dropped.
@@ -32,7 +39,7 @@ import torch.nn.functional as F
 
 from p2v.errors import P2VError
 
-ROUTES = ("uncalibrated", "calibrated-gt", "calibrated-colmap", "calibrated-colmap-free")
+ROUTES = ("uncalibrated", "calibrated-gt", "calibrated-colmap", "calibrated-colmap-free", "calibrated-shape", "calibrated-auto")
 
 
 @dataclass
@@ -126,6 +133,9 @@ def compare(cfg: CompareConfig, progress: bool = True, predictions=None) -> dict
     pose_errors: dict[int, list[float]] = defaultdict(list)
     u_route, c_route = get_route("uncalibrated"), get_route("calibrated")
     colmap_opts = ColmapOptions()
+    prior_seconds: dict[tuple[str, int], float] = defaultdict(float)
+    branches: dict[tuple[str, int], dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    prior_errors: dict[tuple[str, int], list[float]] = defaultdict(list)
 
     def score(route: str, n: int, sample: dict, prob: torch.Tensor) -> None:
         gt = sample["voxels"][0]
@@ -155,26 +165,37 @@ def compare(cfg: CompareConfig, progress: bool = True, predictions=None) -> dict
                         prob = c_route.forward(cal, sample, n).volume[0]
                     seconds[("calibrated-gt", n)] += time.perf_counter() - t0
                     score("calibrated-gt", n, sample, prob)
-            colmap_routes = [r for r in cfg.routes if r.startswith("calibrated-colmap")]
-            if not colmap_routes:
-                continue
             gt_cams = Cameras(sample["K"][0], sample["R"][0], sample["t"][0], sample["image_size"][0])
             grid = GridPlacement(resolution, tuple(float(v) for v in sample["grid_translate"][0]), float(sample["grid_scale"][0]))
             view_ids = [int(v) for v in sample["view_ids"][0]]
+            colmap_cache: dict[int, Any] = {}
+
+            def run_colmap(n: int, idx: int = idx, tax: str = tax, mid: str = mid, view_ids: list[int] = view_ids, cache: dict = colmap_cache):
+                """COLMAP on the HR copies of the first n views, once per object and n (None when it fails)."""
+                if n not in cache:
+                    paths = _hr_paths(data, tax, mid, view_ids[:n])
+                    if not all(p.exists() for p in paths):
+                        raise P2VError("COLMAP routes need the high-resolution copies (ShapeNetRenderingHR); render with --hr-size", paths[0].parent)
+                    t0 = time.perf_counter()
+                    try:
+                        cache[n] = estimate_poses(paths, Path(tmp) / f"{idx}-{n}", colmap_opts)
+                    except PoseEstimationError:
+                        cache[n] = None
+                    pose_seconds[n] += time.perf_counter() - t0
+                return cache[n]
+
+            prior_routes = [r for r in cfg.routes if r in ("calibrated-shape", "calibrated-auto")]
+            if prior_routes:
+                _prior_rows(prior_routes, views, sample, u_pred, gt_cams, grid, run_colmap, pre, data, cal, c_route, score, prior_seconds, branches, prior_errors, failed)
+            colmap_routes = [r for r in cfg.routes if r.startswith("calibrated-colmap")]
+            if not colmap_routes:
+                continue
             for n in views:
                 result = None
                 if n >= 2:
-                    paths = _hr_paths(data, tax, mid, view_ids[:n])
-                    if not all(p.exists() for p in paths):
-                        raise P2VError("calibrated-colmap needs the high-resolution copies (ShapeNetRenderingHR); render with --hr-size", paths[0].parent)
-                    t0 = time.perf_counter()
-                    try:
-                        result = estimate_poses(paths, Path(tmp) / f"{idx}-{n}", colmap_opts)
-                    except PoseEstimationError:
-                        result = None
+                    result = run_colmap(n)
                     if result is not None and len(result.registered) < 3:
                         result = None  # a Sim(3) from camera centres needs three: counted as failed
-                    pose_seconds[n] += time.perf_counter() - t0
                 registered[n].append(0 if result is None else len(result.registered))
                 for route in colmap_routes:
                     if result is None:
@@ -222,6 +243,11 @@ def compare(cfg: CompareConfig, progress: bool = True, predictions=None) -> dict
                 "seconds_per_object": seconds[(route, n)] / objects,
                 "per_category": {t: {"name": c["name"], "n": c["n"], "iou": c[f"iou@{cfg.threshold:g}"], "fscore": c.get("fscore@1%")} for t, c in s["per_category"].items()},
             }
+            if route in ("calibrated-shape", "calibrated-auto"):
+                e["pose_seconds_per_object"] = (prior_seconds[(route, n)] + (pose_seconds[n] if route == "calibrated-auto" else 0.0)) / objects
+                e["pose_branches"] = dict(branches[(route, n)])
+                if prior_errors[(route, n)]:
+                    e["rotation_error_deg_median"] = float(np.median(prior_errors[(route, n)]))
             if route.startswith("calibrated-colmap"):
                 e["pose_seconds_per_object"] = pose_seconds[n] / objects
                 e["views_registered_mean"] = float(np.mean(registered[n])) if registered[n] else 0.0
@@ -230,6 +256,50 @@ def compare(cfg: CompareConfig, progress: bool = True, predictions=None) -> dict
             entry[str(n)] = e
         result["routes"][route] = entry
     return result
+
+
+def _prior_rows(routes, views, sample, u_pred, gt_cams, grid, run_colmap, pre, data, cal, c_route, score, prior_seconds, branches, prior_errors, failed) -> None:
+    """Score ``calibrated-shape`` and ``calibrated-auto`` for one sample at every view count (see the module doc)."""
+    from calib.shape_poses import r2n2_options
+    from p2v.models.inference import inference_autocast
+    from p2v.pose_prior import dataset_view_masks, poses_for_sample
+
+    view_ids = [int(v) for v in sample["view_ids"][0]]
+    masks = dataset_view_masks(data, sample["taxonomy_id"][0], sample["model_id"][0], view_ids, pre_crop(pre))
+    options = r2n2_options()
+    for n in views:
+        for route in routes:
+            t0 = time.perf_counter()
+            colmap = None
+            if route == "calibrated-auto" and n >= 3:
+                res = run_colmap(n)
+                check = (res.report.get("check") or {}) if res is not None else {}
+                if res is not None and len(res.registered) >= 3 and check.get("passed", True):
+                    names = [p.name for p in _hr_paths(Path(data), sample["taxonomy_id"][0], sample["model_id"][0], view_ids[:n])]
+                    index = [names.index(r) for r in res.registered]
+                    colmap = (_colmap_cameras_to_input_frame(res.cameras, 137, pre_crop(pre), 224), index)
+            choice = poses_for_sample(u_pred[n][0], grid, masks[:n], gt_cams.K[:n], colmap, options) if n >= 2 else None
+            prior_seconds[(route, n)] += time.perf_counter() - t0
+            branch = "none" if choice is None else choice.branch
+            branches[(route, n)][branch] += 1
+            if branch == "none":
+                failed[(route, n)] += 1
+                score(route, n, sample, u_pred[n][0])
+                continue
+            keep = torch.tensor(choice.keep)
+            cams = choice.cameras
+            if branch == "colmap":  # reference-free frame: aligned to the reference for scoring, as calibrated-colmap
+                from calib.align import align_cameras
+
+                cams, _, _ = align_cameras(cams, gt_cams[keep])
+            else:
+                from calib.align import _rotation_angle_deg
+
+                prior_errors[(route, n)].extend(_rotation_angle_deg(cams.R.double().numpy(), gt_cams.R[keep].double().numpy()).tolist())
+            sub = {**sample, "images": sample["images"][:, keep], "K": cams.K[None].float(), "R": cams.R[None].float(), "t": cams.t[None].float(), "image_size": cams.size[None].float()}
+            with inference_autocast(cal):
+                prob = c_route.forward(cal, sub, len(keep)).volume[0]
+            score(route, n, sample, prob)
 
 
 def pre_crop(pre) -> tuple[float, float, float, float]:

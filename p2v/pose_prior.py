@@ -382,3 +382,64 @@ def poses_for_images(method: str, image_paths: Sequence, out, model: str | None 
     cams = to_image_cameras(choice.cameras, {"views": [info["views"][i] for i in keep]}, [(rgba[i].shape[1], rgba[i].shape[0]) for i in keep])
     report = {**choice.report, "method": method, "poses": choice.branch, "pose_reason": "; ".join(choice.reasons), "registered": [names[i] for i in keep], "dropped": [n for i, n in enumerate(names) if i not in keep]}
     return cams, [names[i] for i in keep], report
+
+
+def dataset_view_masks(data, taxonomy_id: str, model_id: str, view_ids: Sequence[int], crop: tuple[float, float, float, float], size: int = 224) -> torch.Tensor:
+    """Alpha masks ``(V, size, size)`` of an R2N2-layout object's views, cropped and resized like the test inputs."""
+    from pathlib import Path
+
+    from PIL import Image
+
+    folder = Path(data) / "ShapeNetRendering" / taxonomy_id / model_id / "rendering"
+    alphas = [np.asarray(Image.open(folder / f"{int(v):02d}.png").convert("RGBA"))[..., 3] for v in view_ids]
+    box = tuple(round(c) for c in crop)
+    return crop_masks(alphas, [box] * len(alphas), size)
+
+
+def poses_for_sample(
+    volume: torch.Tensor,
+    placement: GridPlacement,
+    masks: torch.Tensor,
+    K: torch.Tensor,
+    colmap: tuple[Cameras, list[int]] | None = None,
+    options: ShapePoseOptions | None = None,
+) -> PoseChoice:
+    """``calibrated-shape`` / ``calibrated-auto`` of ``p2v compare``: the poses of one data-set sample's views.
+
+    Args:
+        volume: ``(R, R, R)`` the uncalibrated prediction from the same views.
+        masks: ``(V, S, S)`` masks of the network input views; K ``(V, 3, 3)`` their intrinsics.
+        colmap: a usable COLMAP result (``≥ 3`` views, check passed) as cameras of the input
+            views it registered and their indices; merged into the shape frame as in ``auto``,
+            COLMAP alone (reference-free frame) where the shape prior cannot be merged.
+    """
+    from calib.align import normalize_frame
+    from calib.shape_poses import ShapePoseError
+
+    reasons: list[str] = []
+    report: dict = {}
+    shape = None
+    try:
+        shape = shape_poses(volume, placement, masks, K, options)
+        report["shape_poses"] = shape.report
+        if int(shape.ok.sum()) < 2:
+            reasons.append(f"the shape prior posed {int(shape.ok.sum())} views")
+            shape = None
+    except ShapePoseError as e:
+        reasons.append(f"the shape prior failed ({e})")
+    if colmap is not None:
+        cams, index = colmap
+        if shape is not None:
+            try:
+                merged, rep = merge_colmap_and_shape(cams, index, shape)
+                keep = [i for i in range(len(masks)) if i in index or bool(shape.ok[i])]
+                report["pose_merge"] = rep
+                return PoseChoice("colmap+shape", keep, merged[torch.tensor(keep)], reasons, None, None, report)
+            except ValueError as e:
+                reasons.append(f"not merged ({e})")
+        normed, sim = normalize_frame(cams)
+        return PoseChoice("colmap", list(index), normed, reasons, sim, None, report)
+    if shape is not None:
+        keep = [i for i in range(len(masks)) if bool(shape.ok[i])]
+        return PoseChoice("shape", keep, shape.cameras[torch.tensor(keep)], reasons, None, None, report)
+    return PoseChoice("none", [], None, reasons, None, None, report)

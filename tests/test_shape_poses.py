@@ -248,3 +248,17 @@ def test_poses_command_shape_method_writes_cameras_in_the_object_frame(checkpoin
     assert est.K.shape == (N_VIEWS, 3, 3)  # an assumed focal (R2N2's for the network input), not the true one
     rep = json.loads((out / "report.json").read_text())
     assert rep["poses"] == "shape" and rep["evaluation"]["median_rotation_deg"] < 10
+
+
+def test_compare_has_shape_and_auto_rows(checkpoints, monkeypatch, tmp_path):
+    """The new rows of ``p2v compare`` (COLMAP failing here, so auto goes down to the shape prior)."""
+    _fake_colmap(monkeypatch, None)
+    out = tmp_path / "c"
+    rc = main(["compare", "--data", str(EXAMPLE), "--views", "1", "4", "--routes", "uncalibrated", "calibrated-shape", "calibrated-auto", "--categories", "02958343",
+               "--model", str(checkpoints["uncalibrated"]), "--lsm-model", str(checkpoints["calibrated"]), "--no-fscore", "--out", str(out)])
+    assert rc == 0
+    res = json.loads((out / "compare.json").read_text())
+    for route in ("calibrated-shape", "calibrated-auto"):
+        one, four = res["routes"][route]["1"], res["routes"][route]["4"]
+        assert one["failed_poses"] == 1 and one["pose_branches"] == {"none": 1}  # one view: the uncalibrated fallback
+        assert sum(four["pose_branches"].values()) == 1 and 0 <= four["iou"] <= 1
