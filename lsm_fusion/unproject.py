@@ -28,6 +28,9 @@ from torch import Tensor
 from calib.cameras import project_points
 
 
+_OUTSIDE = 3.0  # grid_sample coordinate of invalid voxels: 1.5 map widths beyond the border, every tap in the zero padding
+
+
 def grid_centers(translate: Tensor, scale: Tensor, resolution: int) -> Tensor:
     """Voxel centres of one grid per sample, as ``p2v.grid.GridPlacement.centers``.
 
@@ -120,26 +123,26 @@ def unproject_features(
     uv, z = project_points(points, K, R, t)  # (n, P, 2), (n, P)
     coords = pixels_to_grid_sample(uv, image_size)
     inside = (z > 0) & (coords.abs() <= 1.0).all(dim=-1)  # (n, P)
-    # Voxels behind the camera have meaningless (possibly huge) projections; keep them in a
-    # harmless range before sampling (they are masked out below anyway).
-    coords = torch.where(inside.unsqueeze(-1), coords, coords.detach().clamp(-2.0, 2.0))
-    sampled = F.grid_sample(features, coords.unsqueeze(1), mode="bilinear", padding_mode="zeros", align_corners=False)
-    sampled = sampled.reshape(n, features.shape[1], res, res, res)  # (n, C, 1, P) -> [x, y, z]
-    valid = inside.to(dtype).reshape(n, 1, res, res, res)
-
     # Features are zeroed outside the view whether or not the mask is appended: bilinear
-    # zero padding alone would still let voxels behind the camera sample the image.
-    channels = [sampled * valid]
+    # zero padding alone would still let voxels behind the camera (meaningless, possibly huge
+    # projections) or just beyond the border sample the image. Sending every invalid voxel
+    # far outside the map (all four bilinear taps in the zero padding) zeroes exactly those
+    # features, without a product over all channels and its backward.
+    coords = torch.where(inside.unsqueeze(-1), coords, torch.full_like(coords, _OUTSIDE))
+    sampled = F.grid_sample(features, coords.unsqueeze(1), mode="bilinear", padding_mode="zeros", align_corners=False)
+    # (n, C, 1, P) -> [x, y, z], in the features' dtype (bf16 under autocast) before the concatenation
+    channels = [sampled.reshape(n, features.shape[1], res, res, res).to(out_dtype)]
+    valid = inside.to(out_dtype).reshape(n, 1, res, res, res)
     if depth_channel:
         # Depth relative to the grid centre's depth, in units of the grid side.
         center = grid_centers.reshape(n, res**3, 3).mean(dim=1, keepdim=True)  # (n, 1, 3)
         _, z_center = project_points(center, K, R, t)  # (n, 1)
         side = _grid_side(grid_centers)  # (n,)
         depth = (z - z_center) / side[:, None]
-        channels.append(depth.reshape(n, 1, res, res, res))
+        channels.append(depth.reshape(n, 1, res, res, res).to(out_dtype))
     if validity_channel:
         channels.append(valid)
-    return torch.cat(channels, dim=1).to(out_dtype)
+    return torch.cat(channels, dim=1)
 
 
 def _grid_side(grid_centers: Tensor) -> Tensor:

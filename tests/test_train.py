@@ -158,3 +158,65 @@ def test_sigkill_mid_epoch_then_resume_reaches_the_same_weights(tiny_root, tmp_p
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_stage2_cache_gives_the_uncached_loss(tiny_root, tmp_path):
+    """Stage 2 on the cache of decoded views takes the steps the image path takes (same draws, fp32)."""
+    from p2v.train import Stage, train
+
+    train(_cfg(tiny_root, tmp_path / "s1", stages=[Stage("single-view", 1, 1, False, False)], steps_per_epoch=1), progress=False)
+    losses = {}
+    for cached in (False, True):
+        cfg = _cfg(
+            tiny_root,
+            tmp_path / f"s2-{cached}",
+            stages=[Stage("multi-view", 1, 3, True, True)],
+            steps_per_epoch=2,
+            init_from=str(tmp_path / "s1" / "last"),
+            stage2_cache=cached,
+            cache_draws=3,  # = max_views: a sample takes its draws in order, as the image loader does
+            cache_dtype="float32",
+        )
+        losses[cached] = train(cfg, progress=False)["history"][0]["loss"]
+    assert (tmp_path / "s2-True" / "stage2_cache" / "contexts.npy").is_file()
+    assert not (tmp_path / "s2-False" / "stage2_cache").exists()
+    assert abs(losses[True] - losses[False]) < 1e-5, losses
+
+
+def test_learning_curve_continues_across_legs(tiny_root, tmp_path):
+    """--init and --resume each add a leg; samples_seen counts on and log.csv holds the whole curve."""
+    import csv
+
+    from p2v.train import Stage, train
+
+    one = dict(steps_per_epoch=1, categories=["02933112"])
+    train(_cfg(tiny_root, tmp_path / "a", stages=[Stage("single-view", 2, 1, False, False)], **one), progress=False)
+    # a second leg of the same run (resume with a longer stage), then a new run from its weights
+    train(_cfg(tiny_root, tmp_path / "a", stages=[Stage("single-view", 3, 1, False, False)], **one), progress=False)
+    train(_cfg(tiny_root, tmp_path / "b", stages=[Stage("single-view", 1, 1, False, False)], init_from=str(tmp_path / "a" / "last"), **one), progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "b" / "log.csv")))
+    assert [int(r["leg"]) for r in rows] == [0, 0, 1, 2]
+    assert [int(r["samples_seen"]) for r in rows] == [4, 8, 12, 16]
+    meta = json.loads((tmp_path / "b" / "last.json").read_text())
+    assert meta["samples_seen"] == 16 and [leg["run"] for leg in meta["legs"]] == ["a", "a", "b"]
+    assert all(leg["machine"].startswith(("cpu:", "cuda:")) for leg in meta["legs"])
+
+
+def test_plateau_schedule_halves_then_ends():
+    from p2v.train import LRSchedule, Stage
+
+    opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1e-3)
+    sched = LRSchedule(opt, Stage("s", 100, schedule="plateau", patience=2, lr=1e-3, min_lr=2.5e-4))
+    lrs = []
+    for v in [0.1, 0.2, 0.2, 0.19, 0.3, 0.3, 0.3, 0.3, 0.3, 0.3]:
+        sched.step(v)
+        lrs.append(opt.param_groups[0]["lr"])
+        if sched.done:
+            break
+    # two epochs without a better IoU halve the rate; a rate below min_lr ends the stage
+    assert lrs == [1e-3, 1e-3, 1e-3, 5e-4, 5e-4, 5e-4, 2.5e-4, 2.5e-4, 2.5e-4]
+    assert sched.done
+    state = sched.state_dict()
+    again = LRSchedule(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=2.5e-4), Stage("s", 100, schedule="plateau", patience=2))
+    again.load_state_dict(state)
+    assert again.done and again.best == 0.3

@@ -21,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--grid-channels", type=int, default=32, help="calibrated route: channels of the per-view feature grids (LSM: 32)")
     p.add_argument("--unet3d-channels", type=int, nargs="+", help="calibrated route: channels per level of the 3D U-Net (default 32 64 128)")
     p.add_argument("--feature-channels", type=int, default=32, help="calibrated route: channels of the 2D feature maps (LSM: 32)")
+    p.add_argument("--mctx-hidden", type=int, default=9, help="calibrated route: channels of the mctx scoring layers (the paper's 9; 8 runs 1.4x faster on CPUs)")
     p.add_argument("--backbone-weights", help="torchvision ImageNet state dict file for the ResNet (no downloads)")
     p.add_argument("--stage1-epochs", type=int, default=20, help="single-view epochs (calibrated: added to stage 2)")
     p.add_argument("--stage2-epochs", type=int, default=10, help="multi-view epochs")
@@ -76,6 +77,7 @@ def config_from_args(args: argparse.Namespace):
             grid_channels=args.grid_channels,
             feature_channels=args.feature_channels,
             unet3d_channels=tuple(args.unet3d_channels) if args.unet3d_channels else None,
+            mctx_hidden=args.mctx_hidden,
         ).to_dict()
     if args.max_views < 1 or args.batch_size < 1:
         raise P2VError("--max-views and --batch-size must be at least 1")
