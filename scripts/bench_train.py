@@ -97,6 +97,9 @@ class Variant:
             ``"frozen"`` (autocast inside the encoder and decoder, for a stage that freezes them).
         loop_views: the reference's Python loop over views.
         fused_adam: ``torch.optim.Adam(..., fused=True)`` (one kernel for all parameters).
+        cached: multi-view stage on the stage-2 cache (:mod:`p2v.train.cache`): the step
+            reads decoded context grids instead of images and runs fusion + refiner only
+            (what ``p2v train`` does in a frozen stage; the one-off decoding is not timed).
     """
 
     name: str
@@ -104,6 +107,7 @@ class Variant:
     bf16: str = "none"
     loop_views: bool = False
     fused_adam: bool = False
+    cached: bool = False
 
 
 VARIANTS = {
@@ -114,6 +118,7 @@ VARIANTS = {
     "bf16_frozen": Variant("bf16_frozen", bf16="frozen"),
     "bf16_encoder_fused_adam": Variant("bf16_encoder_fused_adam", bf16="encoder", fused_adam=True),
     "bf16_frozen_fused_adam": Variant("bf16_frozen_fused_adam", bf16="frozen", fused_adam=True),
+    "bf16_cached": Variant("bf16_cached", bf16="all", cached=True),
 }
 
 
@@ -191,6 +196,12 @@ class Trainer:
     def step(self, batch: dict[str, Tensor], views: int) -> float:
         from p2v.train import autocast
 
+        if self.variant.cached:
+            if getattr(self, "_context", None) is None:  # decoded once, as the cache is built once per stage
+                with torch.inference_mode(), autocast(self.device, True):
+                    b, v = batch["images"].shape[:2]
+                    self._context = self.model.encode_decode(batch["images"].flatten(0, 1))[1].float().unflatten(0, (b, v)).half()
+            batch = {"context": self._context.float(), "voxels": batch["voxels"]}  # read back per step, as CachedViews does
         use_all = self.variant.bf16 == "all"
         with autocast(self.device, use_all):
             if self.variant.loop_views:
@@ -419,7 +430,7 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=1, help="timed multi-view cycles (of 1..max-views views, one step each) per variant")
     ap.add_argument("--max-views", type=int, default=5, help="multi-view stage: 1..max-views views per batch (p2v train's default 5)")
     single = ["reference", "fp32", "bf16_all", "bf16_encoder"]
-    multi = ["reference", "fp32", "bf16_all", "bf16_frozen"]
+    multi = ["reference", "fp32", "bf16_all", "bf16_frozen", "bf16_cached"]
     ap.add_argument("--variants", nargs="+", default=single, choices=sorted(VARIANTS), help="single-view stage variants")
     ap.add_argument("--multi-view-variants", nargs="+", default=multi, choices=sorted(VARIANTS))
     ap.add_argument("--stages", nargs="+", default=["single-view", "multi-view"], choices=["single-view", "multi-view"])

@@ -4,7 +4,8 @@
     python scripts/bundle_weights.py runs/lsm/best --route calibrated --eval compare/compare.json
 
 The metadata keeps the model config, the training config, the training data (its hash and
-seed) and the test IoU the evaluation measured, so a user can see what the default is.
+seed), the test IoU the evaluation measured and the learning curve with its legs, so a user
+can see what the default is and ``p2v train --init`` from it continues the curve.
 """
 
 from __future__ import annotations
@@ -42,6 +43,11 @@ def main() -> None:
         "metrics": {"val_iou@0.3": meta.get("metrics", {}).get("val_iou@0.3"), "test_iou@0.3": args.test_iou},
         "note": args.note,
         "dtype": "float16",
+        # the learning curve across legs (samples seen, val IoU, lr, seconds) and what trained each leg
+        "samples_seen": meta.get("samples_seen"),
+        "legs": meta.get("legs", []),
+        "curve": meta.get("curve", []),
+        "best_val_iou": meta.get("best_val_iou"),
     }
     stem = WEIGHTS_DIR / BUNDLED[args.route]
     save_checkpoint(stem, model, out, dtype=torch.float16)

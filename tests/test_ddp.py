@@ -151,6 +151,8 @@ def test_two_ranks_reach_the_weights_of_one_process(ddp_root, tmp_path):
     assert json.loads((tmp_path / "ddp" / "last.json").read_text())["global_epoch"] == 0
     resumed = _torchrun(_cfg(ddp_root, tmp_path / "ddp"))
     assert resumed.stdout.count("resuming from") == 1  # printed by rank 0 only
+    # no per-step layout copies into DDP's buckets, no wasted search for unused parameters
+    assert "Grad strides do not match" not in resumed.stderr and "find_unused_parameters=True" not in resumed.stderr
 
     a, b = _weights(tmp_path / "single"), _weights(tmp_path / "ddp")
     diff = update_difference(a, b, _initial_weights(single))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 
@@ -113,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
     from p2v.train import train
 
     summary = train(cfg, backbone_weights=args.backbone_weights)
-    print(f"best validation IoU@0.3 {summary['best_val_iou']:.4f} (epoch {summary['best_epoch']}); checkpoints in {summary['out']}")
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, once
+        print(f"best validation IoU@0.3 {summary['best_val_iou']:.4f} (epoch {summary['best_epoch']}); checkpoints in {summary['out']}")
     bad = Path(cfg.out) / "bad_samples.json"
     if cfg.on_bad_sample == "skip" and bad.is_file():
         counts = {split: len(v.get("samples", {})) for split, v in json.loads(bad.read_text()).items()}

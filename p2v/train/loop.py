@@ -62,6 +62,13 @@ def set_stage_mode(model: nn.Module, stage: Stage) -> list[nn.Parameter]:
     return [p for p in m.parameters() if p.requires_grad]
 
 
+def _bypassed_parameters(model: nn.Module, stage: Stage) -> bool:
+    """Whether a stage leaves trainable parameters without gradient: a fusion with weights, switched off."""
+    m = unwrap(model)
+    fusion = getattr(m, "fusion", None)
+    return not stage.fusion and hasattr(m, "fusion_enabled") and fusion is not None and any(p.requires_grad for p in fusion.parameters())
+
+
 def uses_cache(cfg: "TrainConfig", route, stage: Stage, ranks: "Ranks") -> bool:
     """Whether a stage trains on the stage-2 cache: a frozen Pix2Vox++ stage, one process
     (under torchrun every rank would decode the whole set: the stage runs uncached)."""
@@ -340,7 +347,15 @@ def _run_stage(run: _Run, si: int, first_epoch: int, opt_state, sched_state, pro
     if run.ranks.distributed:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
-        net = DDP(run.model, device_ids=[run.device.index] if run.device.type == "cuda" else None, find_unused_parameters=True)
+        # Only a stage that bypasses the fusion leaves trainable parameters unused (Pix2Vox++'s
+        # stage 1); elsewhere the search for them is a wasted graph traversal per step. The
+        # gradients are the buckets' views, so channels-last weights need no copy into them.
+        net = DDP(
+            run.model,
+            device_ids=[run.device.index] if run.device.type == "cuda" else None,
+            find_unused_parameters=_bypassed_parameters(run.model, stage),
+            gradient_as_bucket_view=True,
+        )
     opt = torch.optim.Adam(params, lr=stage.lr, betas=(0.9, 0.999))
     sched = LRSchedule(opt, stage)
     if opt_state is not None:
