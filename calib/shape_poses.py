@@ -502,15 +502,15 @@ def _estimate(occupancy: torch.Tensor, placement: Placement, masks: torch.Tensor
     # silhouette IoU and the views' silhouette coherence.
     chosen = list(best)
     coherence = None
-    w = options.coherence_weight
-    if w > 0 and v >= max(2, options.coherence_min_views):
+    cw = options.coherence_weight
+    if cw > 0 and v >= max(2, options.coherence_min_views):
         # Every hypothesis's pixels of the hull grid and mask test, once; a choice is then an AND.
         uv_h, inside_h = _hull_terms(R, t, f_s[view_idx], c_s[view_idx], m_s[view_idx], _cube_points(placement, 32))
 
         def objective(sel: list[int]) -> tuple[float, torch.Tensor]:
             j = torch.tensor(sel)
             coh = _coherence(uv_h[j], inside_h[j].all(0), m_s)
-            return float(((1 - w) * iou[j] + w * coh).mean()), coh
+            return float(((1 - cw) * iou[j] + cw * coh).mean()), coh
 
         score, coherence = objective(chosen)
         for _ in range(options.coherence_passes):

@@ -9,9 +9,8 @@ LSM-Ctx-Fusion (``--lsm-model``) reconstructs with those poses. Recorded per n:
   canonical frame: no alignment), also modulo a half turn about +Y (what a silhouette of a
   table, a cabinet or a sofa cannot tell), and camera-centre error in % of the true distance;
 * IoU@0.3 of ``uncalibrated``, ``calibrated-shape`` and ``calibrated-gt`` (the data set's
-  cameras) on the same objects and views; with ``--colmap`` also ``calibrated-auto``
-  (COLMAP on the 512² copies where it registers ≥ 3 views, merged with the shape prior;
-  else the shape prior; else uncalibrated);
+  cameras) on the same objects and views (``calibrated-auto``, which adds COLMAP at ~10 s per
+  object and view count, is a row of ``p2v compare --routes ... calibrated-auto``);
 * seconds of pose estimation per object (wall; the machine's load average is recorded).
 
     python scripts/bench_shape_poses.py --data data/r2n2 --model runs/f32 --objects-per-category 20 --views 2 4 8 --out runs/shape_poses
@@ -22,6 +21,7 @@ Writes ``OUT/bench_shape_poses.json`` and ``OUT/bench_shape_poses.png``.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections import defaultdict
@@ -65,9 +65,8 @@ def main() -> int:
     ap.add_argument("--objects-per-category", type=int, default=2)
     ap.add_argument("--views", type=int, nargs="+", default=[2, 4, 8])
     ap.add_argument("--subset", default="test")
-    ap.add_argument("--colmap", action="store_true", help="also calibrated-auto (COLMAP on the HR copies, slow: ~10 s per object and view count)")
     ap.add_argument("--prior", default="r2n2", choices=["r2n2", "none"], help="r2n2: search and refine within R2N2's camera distribution (calib.shape_poses.r2n2_options); none: the broad defaults of user photos (default: %(default)s)")
-    ap.add_argument("--refine-steps", type=int, default=None, help="override ShapePoseOptions.refine_steps")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a ShapePoseOptions field (JSON value), e.g. --set min_iou=0.6")
     ap.add_argument("--gt-shape", action="store_true", help="pose against the ground-truth voxels instead of the reconstruction (the estimator's upper bound)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--out", required=True)
@@ -88,7 +87,7 @@ def main() -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     views = tuple(sorted(set(args.views)))
-    over = {} if args.refine_steps is None else {"refine_steps": args.refine_steps}
+    over = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     options = r2n2_options(**over) if args.prior == "r2n2" else ShapePoseOptions(**over)
     uncal, umeta = load_checkpoint(resolve_model(args.model, "uncalibrated"))
     cal, cmeta = load_checkpoint(resolve_model(args.lsm_model, "calibrated"))
@@ -99,7 +98,7 @@ def main() -> int:
     u_route, c_route = get_route("uncalibrated"), get_route("calibrated")
     crop = tuple(int(v) for v in pre_crop(pre))
     names = dict(CATEGORIES)
-    routes = ["uncalibrated", "calibrated-shape", "calibrated-gt"] + (["calibrated-auto"] if args.colmap else [])
+    routes = ["uncalibrated", "calibrated-shape", "calibrated-gt"]
     scores: dict[tuple[str, int], list[float]] = defaultdict(list)
     errors: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     per_cat: dict[tuple[str, int], list[float]] = defaultdict(list)
