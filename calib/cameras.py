@@ -131,6 +131,8 @@ def project_points(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: to
         ``(uv, depth)``: pixels ``(..., N, 2)`` (corner-origin convention) and camera-frame
         depth ``z`` ``(..., N)``. Points with ``z <= 0`` get non-finite-free but meaningless
         ``uv``; callers mask them with ``depth > 0``.
+
+    Hand-written: ``kornia.geometry.camera.project_points`` drops K's skew and adds its eps to ``z``.
     """
     if points.shape[-1] != 3:
         raise ValueError(f"points must be (..., N, 3), got {tuple(points.shape)}")
@@ -213,6 +215,9 @@ def unproject_pixels(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, R: 
     Returns:
         ``(..., N, 3)`` world points ``X = Rᵀ (z · K⁻¹ [u, v, 1]ᵀ − t)``. Differentiable in
         every argument.
+
+    Hand-written: ``kornia.geometry.camera.unproject_points`` (camera frame, tested equal
+    without skew) drops K's skew.
     """
     if uv.shape[-1] != 2 or depth.shape != uv.shape[:-1]:
         raise ValueError(f"uv must be (..., N, 2) and depth (..., N), got {tuple(uv.shape)}, {tuple(depth.shape)}")
@@ -237,6 +242,7 @@ def pixel_to_grid_sample_coords(uv: torch.Tensor, width: float | torch.Tensor, h
     value when ``p = u − 0.5``.
 
     ``width``/``height`` are numbers or tensors broadcastable to ``uv[..., 0]``.
+    Hand-written because kornia has only the corner-aligned normalisation.
     """
     if uv.shape[-1] != 2:
         raise ValueError(f"uv must be (..., 2), got {tuple(uv.shape)}")

@@ -29,7 +29,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
+import shutil
 import struct
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,31 +43,13 @@ import torch
 
 from calib.cameras import R2N2_DISTANCE_SCALE, Cameras, look_at, r2n2_intrinsics
 from p2v.errors import P2VError
-from p2v.io import write_json, write_text
+from p2v.io import atomic_path, write_json
 
 # Tolerances for validating what files contain: text formats round values, so a rotation is
 # accepted when RᵀR is within 1e-3 of the identity (and re-orthonormalised), a quaternion
 # when its norm is within 1e-3 of 1 (and normalised).
 ROTATION_ATOL = 1e-3
 QUATERNION_ATOL = 1e-3
-
-# (name, number of parameters, index of fx, fy, cx, cy in the parameter list) for the COLMAP
-# camera models that are a pinhole plus (optional) distortion. Ids are COLMAP's
-# (CameraModelId); fisheye and other non-pinhole models are refused by name.
-_COLMAP_PINHOLE_MODELS: dict[int, tuple[str, int, tuple[int, int, int, int]]] = {
-    0: ("SIMPLE_PINHOLE", 3, (0, 0, 1, 2)),
-    1: ("PINHOLE", 4, (0, 1, 2, 3)),
-    2: ("SIMPLE_RADIAL", 4, (0, 0, 1, 2)),
-    3: ("RADIAL", 5, (0, 0, 1, 2)),
-    4: ("OPENCV", 8, (0, 1, 2, 3)),
-    6: ("FULL_OPENCV", 12, (0, 1, 2, 3)),
-}
-_COLMAP_OTHER_MODELS = {
-    5: "OPENCV_FISHEYE", 7: "FOV", 8: "SIMPLE_RADIAL_FISHEYE", 9: "RADIAL_FISHEYE", 10: "THIN_PRISM_FISHEYE",
-    11: "RAD_TAN_THIN_PRISM_FISHEYE", 12: "SIMPLE_DIVISION", 13: "DIVISION", 14: "SIMPLE_FISHEYE", 15: "FISHEYE",
-    16: "EUCM", 17: "EQUIRECTANGULAR",
-}
-_COLMAP_MODEL_IDS = {name: i for i, (name, _, _) in _COLMAP_PINHOLE_MODELS.items()} | {n: i for i, n in _COLMAP_OTHER_MODELS.items()}
 
 # OpenGL camera axes (+Y up, +Z backward) ↔ OpenCV axes (+Y down, +Z forward): flip Y and Z.
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0])
@@ -112,39 +97,28 @@ def check_rotation(R: np.ndarray, where: str, path: str | os.PathLike | None = N
 
 
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``(w, x, y, z)`` (COLMAP text order) → rotation matrix ``(3, 3)``."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    """Quaternion ``(w, x, y, z)`` (COLMAP text order), normalised → rotation matrix ``(3, 3)`` float64.
+
+    A thin wrapper of ``kornia.geometry.conversions.quaternion_to_rotation_matrix`` (same
+    order, w first) for numpy callers.
+    """
+    from kornia.geometry.conversions import quaternion_to_rotation_matrix
+
+    q = np.asarray(q, dtype=np.float64)
+    return quaternion_to_rotation_matrix(torch.from_numpy(q / np.linalg.norm(q))).numpy()
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``(3, 3)`` → unit quaternion ``(w, x, y, z)`` with ``w >= 0``.
+    """Rotation matrix ``(3, 3)`` → unit quaternion ``(w, x, y, z)`` with ``w >= 0``, float64.
 
-    Shepperd's method: divide by the largest of the four diagonal combinations so the result
-    stays accurate for rotations near 180°.
+    A thin wrapper of ``kornia.geometry.conversions.rotation_matrix_to_quaternion`` (which
+    branches on the largest diagonal combination, accurate near 180°), normalised and with
+    the sign fixed so that each rotation has one quaternion.
     """
-    R = np.asarray(R, dtype=np.float64)
-    tr = np.trace(R)
-    cands = [tr, R[0, 0], R[1, 1], R[2, 2]]
-    k = int(np.argmax(cands))
-    if k == 0:
-        s = 2.0 * math.sqrt(max(1.0 + tr, 1e-300))
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif k == 1:
-        s = 2.0 * math.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 1e-300))
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif k == 2:
-        s = 2.0 * math.sqrt(max(1.0 + R[1, 1] - R[0, 0] - R[2, 2], 1e-300))
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + R[2, 2] - R[0, 0] - R[1, 1], 1e-300))
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
+    from kornia.geometry.conversions import rotation_matrix_to_quaternion
+
+    q = rotation_matrix_to_quaternion(torch.from_numpy(np.asarray(R, dtype=np.float64))).numpy()
+    q = q / np.linalg.norm(q)
     return -q if q[0] < 0 else q
 
 
@@ -437,106 +411,33 @@ class ColmapModel:
     track_lengths: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
-def _colmap_K(model_id: int, params: np.ndarray, where: str, path: Path) -> tuple[str, np.ndarray]:
-    if model_id not in _COLMAP_PINHOLE_MODELS:
-        name = _COLMAP_OTHER_MODELS.get(model_id, f"id {model_id}")
-        raise P2VError(f"{where}: camera model {name} is not a pinhole model; undistort the images first (colmap image_undistorter)", path)
-    name, n, (ifx, ify, icx, icy) = _COLMAP_PINHOLE_MODELS[model_id]
-    if len(params) != n:
-        raise P2VError(f"{where}: {name} needs {n} parameters, got {len(params)}", path)
-    if not np.all(np.isfinite(params)):
-        raise P2VError(f"{where}: camera parameters contain NaN or infinity", path)
-    K = np.array([[params[ifx], 0.0, params[icx]], [0.0, params[ify], params[icy]], [0.0, 0.0, 1.0]])
-    return name, K
+# The camera models whose first parameters are a pinhole's (COLMAP's CameraModelId names); the
+# pinhole Cameras keep K and drop the distortion. Fisheye and other models are refused.
+_COLMAP_PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+_COLMAP_STEMS = ("cameras", "images", "points3D")
+# COLMAP's messages for a reference to something absent, in the project's words (ids of the trivial rigs
+# pycolmap makes for models without rigs/frames files are the camera ids).
+_COLMAP_MESSAGES = (
+    (re.compile(r"Rig with ID (\d+) does not exist"), r"an image references camera \1, which is not in the cameras file"),
+    (re.compile(r"Camera with ID (\d+) does not exist"), r"an image references camera \1, which is not in the cameras file"),
+    (re.compile(r"Image with ID (\d+) does not exist"), r"a point's track references image \1, which is not in the images file"),
+)
 
 
-def _check_quaternion(q: np.ndarray, where: str, path: Path) -> np.ndarray:
-    if not np.all(np.isfinite(q)):
-        raise P2VError(f"{where}: quaternion contains NaN or infinity", path)
-    n = float(np.linalg.norm(q))
-    if abs(n - 1.0) > QUATERNION_ATOL:
-        raise P2VError(f"{where}: quaternion (qw, qx, qy, qz) = {q.tolist()} is not unit length (norm {n:.6g})", path)
-    return quaternion_to_rotation(q)
+def _colmap_format(folder: Path) -> str:
+    """``"bin"`` or ``"txt"``: all three binary files, else the text files, each of which must exist.
 
-
-def _read_colmap_text(folder: Path):
-    cams: dict[int, tuple[int, int, int, np.ndarray]] = {}
-    p = folder / "cameras.txt"
-    for lineno, line in _text_lines(p):
-        tok = line.split()
-        where = f"line {lineno}"
-        if len(tok) < 5:
-            raise P2VError(f"{where}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[], got {line!r}", p)
-        try:
-            cid, w, h = int(tok[0]), int(tok[2]), int(tok[3])
-            params = np.array([float(x) for x in tok[4:]])
-        except ValueError:
-            raise P2VError(f"{where}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[] as numbers, got {line!r}", p) from None
-        if tok[1] not in _COLMAP_MODEL_IDS:
-            raise P2VError(f"{where}: unknown camera model {tok[1]!r}", p)
-        if cid in cams:
-            raise P2VError(f"{where}: camera id {cid} appears twice", p)
-        cams[cid] = (_COLMAP_MODEL_IDS[tok[1]], w, h, params)
-
-    images: list[tuple[int, np.ndarray, np.ndarray, int, str]] = []
-    p = folder / "images.txt"
-    lines = _text_lines(p, keep_empty=True)
-    i = 0
-    while i < len(lines):
-        lineno, line = lines[i]
-        if not line or line.startswith("#"):
-            i += 1
-            continue
-        tok = line.split()
-        where = f"line {lineno}"
-        if len(tok) < 10:
-            raise P2VError(f"{where}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {line!r}", p)
-        try:
-            iid, cid = int(tok[0]), int(tok[8])
-            q = np.array([float(x) for x in tok[1:5]])
-            t = np.array([float(x) for x in tok[5:8]])
-        except ValueError:
-            raise P2VError(f"{where}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME as numbers, got {line!r}", p) from None
-        # The line after an image line holds its 2D points (it may be empty).
-        if i + 1 < len(lines):
-            pts = lines[i + 1][1].split()
-            if len(pts) % 3:
-                raise P2VError(f"line {lines[i + 1][0]}: POINTS2D must be (X, Y, POINT3D_ID) triples", p)
-        images.append((iid, q, t, cid, " ".join(tok[9:])))
-        i += 2
-
-    points: list[tuple[int, np.ndarray, np.ndarray, float, list[int]]] = []
-    p = folder / "points3D.txt"
-    for lineno, line in _text_lines(p):
-        tok = line.split()
-        where = f"line {lineno}"
-        if len(tok) < 8 or (len(tok) - 8) % 2:
-            raise P2VError(f"{where}: expected POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, POINT2D_IDX) pairs", p)
-        try:
-            pid = int(tok[0])
-            xyz = np.array([float(x) for x in tok[1:4]])
-            rgb = np.array([int(x) for x in tok[4:7]])
-            err = float(tok[7])
-            track = [int(x) for x in tok[8::2]]
-        except ValueError:
-            raise P2VError(f"{where}: expected POINT3D_ID X Y Z R G B ERROR TRACK[] as numbers", p) from None
-        points.append((pid, xyz, rgb, err, track))
-    return cams, images, points, {k: folder / f"{k}.txt" for k in ("cameras", "images", "points3D")}
-
-
-def _text_lines(path: Path, keep_empty: bool = False) -> list[tuple[int, str]]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise P2VError("not a text file (UTF-8)", path) from None
-    except OSError as e:
-        raise P2VError(f"cannot read ({e.strerror})", path) from None
-    out = []
-    for n, raw in enumerate(text.splitlines(), 1):
-        line = raw.strip()
-        if keep_empty or (line and not line.startswith("#")):
-            out.append((n, line))
-    return out
+    Checked here because COLMAP's own message names only the folder, not the missing file.
+    """
+    if all((folder / f"{s}.bin").is_file() for s in _COLMAP_STEMS):
+        return "bin"
+    have_bin = any((folder / f"{s}.bin").is_file() for s in _COLMAP_STEMS)
+    have_txt = any((folder / f"{s}.txt").is_file() for s in _COLMAP_STEMS)
+    ext = "bin" if have_bin and not have_txt else "txt"
+    for s in _COLMAP_STEMS:
+        if not (folder / f"{s}.{ext}").is_file():
+            raise P2VError(f"missing file of the COLMAP model ({', '.join(f'{x}.{ext}' for x in _COLMAP_STEMS)} are needed)", folder / f"{s}.{ext}")
+    return ext
 
 
 class _Reader:
@@ -563,117 +464,181 @@ class _Reader:
             raise P2VError(f"truncated at byte {self.pos}", self.path)
         self.pos += n
 
-    def string(self) -> str:
+    def string(self) -> None:
         end = self.buf.find(b"\0", self.pos)
         if end < 0:
             raise P2VError(f"truncated image name at byte {self.pos}", self.path)
-        s = self.buf[self.pos:end].decode("utf-8", errors="replace")
         self.pos = end + 1
-        return s
 
     def done(self) -> None:
         if self.pos != len(self.buf):
             raise P2VError(f"{len(self.buf) - self.pos} unexpected trailing bytes", self.path)
 
 
-def _read_colmap_binary(folder: Path):
-    _all = {**{i: n for i, (_, n, _) in _COLMAP_PINHOLE_MODELS.items()}, 5: 8, 7: 5, 8: 4, 9: 5, 10: 12, 11: 16, 12: 4, 13: 5, 14: 3, 15: 4, 16: 6, 17: 2}
-    cams = {}
+def _check_colmap_binary(folder: Path) -> None:
+    """Walk the records of ``cameras/images/points3D.bin``, checking every count against the bytes left.
+
+    Kept by hand because pycolmap allocates whatever a truncated file's counts claim: on a
+    truncated ``images.bin`` it raised ``std::bad_alloc`` or was killed for memory here.
+    """
+    import pycolmap
+
     r = _Reader(folder / "cameras.bin")
     (n,) = r.read("Q")
     for k in range(n):
-        cid, mid, w, h = r.read("iiQQ")
-        if mid not in _all:
-            raise P2VError(f"camera {k} (id {cid}): unknown camera model id {mid}", r.path)
-        if cid in cams:
-            raise P2VError(f"camera id {cid} appears twice", r.path)
-        cams[cid] = (mid, w, h, np.array(r.read("d" * _all[mid])))
+        cid, mid, _, _ = r.read("iiQQ")
+        try:
+            n_params = len(pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId(mid), 1.0, 1, 1).params)
+        except (ValueError, TypeError, RuntimeError):
+            raise P2VError(f"camera {k} (id {cid}): unknown camera model id {mid}", r.path) from None
+        r.skip(8 * n_params)
     r.done()
-
-    images = []
     r = _Reader(folder / "images.bin")
     (n,) = r.read("Q")
     for _ in range(n):
-        iid, qw, qx, qy, qz, tx, ty, tz, cid = r.read("idddddddi")
-        name = r.string()
+        r.read("idddddddi")
+        r.string()
         (npts,) = r.read("Q")
         r.skip(24 * npts)  # x, y (double) and point3D_id (int64) per 2D point
-        images.append((iid, np.array([qw, qx, qy, qz]), np.array([tx, ty, tz]), cid, name))
     r.done()
-
-    points = []
     r = _Reader(folder / "points3D.bin")
     (n,) = r.read("Q")
     for _ in range(n):
-        pid, x, y, z, cr, cg, cb, err, tl = r.read("QdddBBBdQ")
-        track = list(r.read("ii" * tl)[::2]) if tl else []
-        points.append((pid, np.array([x, y, z]), np.array([cr, cg, cb]), err, track))
+        *_, tl = r.read("QdddBBBdQ")
+        r.skip(8 * tl)  # image_id, point2D_idx (uint32 each) per observation
     r.done()
-    return cams, images, points, {k: folder / f"{k}.bin" for k in ("cameras", "images", "points3D")}
+
+
+def _pycolmap_read(folder: Path, ext: str):
+    """``pycolmap.Reconstruction`` of a model folder; COLMAP's failure → P2VError naming the file."""
+    import pycolmap
+
+    if ext == "bin":
+        _check_colmap_binary(folder)
+    rec = pycolmap.Reconstruction()
+    try:
+        (rec.read_binary if ext == "bin" else rec.read_text)(str(folder))
+        return rec
+    except (ValueError, IndexError, RuntimeError, MemoryError, TypeError, OverflowError) as e:
+        error = e
+    path, message = _colmap_culprit(folder, ext), str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+    for pattern, words in _COLMAP_MESSAGES:
+        if pattern.search(message):
+            message = pattern.sub(words, message)
+            break
+    else:
+        hint = _camera_params_hint(path) if path.name == "cameras.txt" else None
+        message = hint or f"COLMAP cannot read it, malformed or truncated ({message})"
+    raise P2VError(message, path) from None
+
+
+def _colmap_culprit(folder: Path, ext: str) -> Path:
+    """The file a failed read is due to: read the files one more at a time, the others empty.
+
+    COLMAP's messages name the line of its own source, not the input file; this runs only
+    after a failure (at most three more reads of the same files).
+    """
+    import pycolmap
+
+    empty = b"\0" * 8 if ext == "bin" else b""  # a record count of 0 / no lines
+    with tempfile.TemporaryDirectory(prefix="p2v-colmap-check-") as tmp:
+        for k, stem in enumerate(_COLMAP_STEMS):
+            for j, other in enumerate(_COLMAP_STEMS):
+                dst = Path(tmp) / f"{other}.{ext}"
+                dst.unlink(missing_ok=True)
+                if j <= k:
+                    dst.symlink_to((folder / f"{other}.{ext}").resolve())
+                else:
+                    dst.write_bytes(empty)
+            try:
+                pycolmap.Reconstruction(tmp)
+            except (ValueError, IndexError, RuntimeError, MemoryError, TypeError, OverflowError):
+                return folder / f"{stem}.{ext}"
+    extra = [folder / f"{s}.{ext}" for s in ("rigs", "frames") if (folder / f"{s}.{ext}").is_file()]
+    return extra[0] if extra else folder
+
+
+def _camera_params_hint(path: Path) -> str | None:
+    """For a text cameras file COLMAP refused: the first line whose parameter count does not fit
+    its model (COLMAP says only that ``VerifyParams`` failed); the count comes from pycolmap."""
+    import pycolmap
+
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError):
+        return None
+    for lineno, line in enumerate(lines, 1):
+        tok = line.split()
+        if not tok or tok[0].startswith("#") or len(tok) < 4:
+            continue
+        try:
+            n = len(pycolmap.Camera.create_from_model_name(1, tok[1], 1.0, 1, 1).params)
+        except (ValueError, TypeError, RuntimeError):
+            return f"line {lineno}: unknown camera model {tok[1]!r}"
+        if len(tok) - 4 != n:
+            return f"line {lineno}: camera {tok[0]}: {tok[1]} needs {n} parameters, got {len(tok) - 4}"
+    return None
 
 
 def read_colmap_model(folder: str | os.PathLike, dtype: torch.dtype = torch.float32) -> ColmapModel:
-    """Read and validate a COLMAP sparse model folder (``.bin`` preferred, else ``.txt``).
+    """Read a COLMAP sparse model folder through ``pycolmap.Reconstruction``, then validate it.
 
     Needs ``cameras``, ``images`` and ``points3D`` (all three ``.bin`` or all three ``.txt``;
-    COLMAP ≥ 3.12's ``rigs``/``frames`` files are not needed: images carry their composed
-    ``cam_from_world``). Raises :class:`P2VError` naming the file for: a missing file, a
-    malformed or truncated line/record, an unknown or non-pinhole camera model, a wrong
-    number of parameters, non-finite numbers, a non-unit quaternion, an image that references
-    a missing camera, a point whose track references a missing image, duplicate ids or names.
+    COLMAP ≥ 3.12's ``rigs``/``frames`` files are read when present, not needed). pycolmap
+    reads text and binary models and raises on malformed or truncated files and on
+    references to absent cameras or images; on top of that, the project refuses non-pinhole
+    camera models, non-positive sizes or focal lengths, non-finite numbers, non-unit
+    quaternions (text files store them rounded: within 1e-3 of unit length is accepted and
+    normalised) and duplicate image names. Every refusal is a :class:`P2VError` naming the
+    file. Images without a pose are left out.
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise P2VError("COLMAP model folder not found", folder)
-    stems = ("cameras", "images", "points3D")
-    if all((folder / f"{s}.bin").is_file() for s in stems):
-        cams, images, points, paths = _read_colmap_binary(folder)
-    else:
-        have_bin = any((folder / f"{s}.bin").is_file() for s in stems)
-        have_txt = any((folder / f"{s}.txt").is_file() for s in stems)
-        ext = "bin" if have_bin and not have_txt else "txt"
-        for s in stems:
-            if not (folder / f"{s}.{ext}").is_file():
-                raise P2VError(f"missing file of the COLMAP model ({', '.join(f'{x}.{ext}' for x in stems)} are needed)", folder / f"{s}.{ext}")
-        cams, images, points, paths = _read_colmap_text(folder)
+    ext = _colmap_format(folder)
+    paths = {s: folder / f"{s}.{ext}" for s in _COLMAP_STEMS}
+    rec = _pycolmap_read(folder, ext)
 
     intr = {}
-    for cid, (mid, w, h, params) in cams.items():
-        name, K = _colmap_K(mid, params, f"camera {cid}", paths["cameras"])
-        if w <= 0 or h <= 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise P2VError(f"camera {cid}: size and focal length must be positive (w={w}, h={h}, f={K[0, 0]:g})", paths["cameras"])
-        intr[cid] = (name, K, np.array([w, h], dtype=np.float64), params)
+    for cid, cam in rec.cameras.items():
+        where = f"camera {cid}"
+        name = cam.model.name
+        if name not in _COLMAP_PINHOLE_MODELS:
+            raise P2VError(f"{where}: camera model {name} is not a pinhole model; undistort the images first (colmap image_undistorter)", paths["cameras"])
+        params = np.asarray(cam.params, dtype=np.float64)
+        if not np.all(np.isfinite(params)):
+            raise P2VError(f"{where}: camera parameters contain NaN or infinity", paths["cameras"])
+        K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
+        if cam.width <= 0 or cam.height <= 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise P2VError(f"{where}: size and focal length must be positive (w={cam.width}, h={cam.height}, f={K[0, 0]:g})", paths["cameras"])
+        intr[cid] = (name, K, np.array([cam.width, cam.height], dtype=np.float64), params)
 
     Ks, Rs, ts, sizes, names, iids, cids, models, params_out = [], [], [], [], [], [], [], [], []
     seen_names: set[str] = set()
-    for iid, q, t, cid, name in sorted(images, key=lambda x: x[0]):
-        where = f"image {iid} ({name!r})"
-        if cid not in intr:
-            raise P2VError(f"{where}: references camera {cid}, which is not in {paths['cameras'].name}", paths["images"])
-        if iid in iids:
-            raise P2VError(f"image id {iid} appears twice", paths["images"])
-        if name in seen_names:
+    for iid in sorted(rec.images.keys()):
+        image = rec.images[iid]
+        if not image.has_pose:
+            continue
+        where = f"image {iid} ({image.name!r})"
+        if image.name in seen_names:
             raise P2VError(f"{where}: image name appears twice", paths["images"])
+        pose = image.cam_from_world()
+        x, y, z, w = np.asarray(pose.rotation.quat, dtype=np.float64)  # pycolmap: x, y, z, w
+        R = _check_quaternion(np.array([w, x, y, z]), where, paths["images"])
+        t = np.asarray(pose.translation, dtype=np.float64)
         if not np.all(np.isfinite(t)):
             raise P2VError(f"{where}: translation contains NaN or infinity", paths["images"])
-        R = _check_quaternion(q, where, paths["images"])
-        mname, K, size, prm = intr[cid]
-        Ks.append(K), Rs.append(R), ts.append(t), sizes.append(size), names.append(name)
-        iids.append(iid), cids.append(cid), models.append(mname), params_out.append(prm)
-        seen_names.add(name)
+        mname, K, size, prm = intr[image.camera_id]
+        Ks.append(K), Rs.append(R), ts.append(t), sizes.append(size), names.append(image.name)
+        iids.append(iid), cids.append(image.camera_id), models.append(mname), params_out.append(prm)
+        seen_names.add(image.name)
 
-    known = set(iids)
-    xyz, rgb, err, tl, seen_pids = [], [], [], [], set()
-    for pid, p, c, e, track in points:
-        if pid in seen_pids:
-            raise P2VError(f"point {pid} appears twice", paths["points3D"])
-        if not np.all(np.isfinite(p)):
+    xyz, rgb, err, tl = [], [], [], []
+    for pid in sorted(rec.points3D.keys()):
+        p = rec.points3D[pid]
+        if not np.all(np.isfinite(p.xyz)):
             raise P2VError(f"point {pid}: coordinates contain NaN or infinity", paths["points3D"])
-        bad = [i for i in track if i not in known]
-        if bad:
-            raise P2VError(f"point {pid}: track references image {bad[0]}, which is not in {paths['images'].name}", paths["points3D"])
-        seen_pids.add(pid)
-        xyz.append(p), rgb.append(c), err.append(e), tl.append(len(track))
+        xyz.append(np.asarray(p.xyz, dtype=np.float64)), rgb.append(np.asarray(p.color)), err.append(float(p.error)), tl.append(p.track.length())
     return ColmapModel(
         _to_cameras(Ks, Rs, ts, sizes, dtype), names, iids, cids, models, params_out,
         np.array(xyz, dtype=np.float64).reshape(-1, 3), np.array(rgb, dtype=np.uint8).reshape(-1, 3),
@@ -681,46 +646,67 @@ def read_colmap_model(folder: str | os.PathLike, dtype: torch.dtype = torch.floa
     )
 
 
-def write_colmap_text(folder: str | os.PathLike, cameras: Cameras, names: Sequence[str], points: np.ndarray | None = None, colors: np.ndarray | None = None) -> None:
-    """Write a COLMAP text model (``cameras.txt``, ``images.txt``, ``points3D.txt``) from Cameras.
+def _check_quaternion(q: np.ndarray, where: str, path: Path) -> np.ndarray:
+    """``(w, x, y, z)`` → rotation, refusing non-finite or non-unit quaternions (within QUATERNION_ATOL)."""
+    if not np.all(np.isfinite(q)):
+        raise P2VError(f"{where}: quaternion contains NaN or infinity", path)
+    n = float(np.linalg.norm(q))
+    if abs(n - 1.0) > QUATERNION_ATOL:
+        raise P2VError(f"{where}: quaternion (qw, qx, qy, qz) = {q.tolist()} is not unit length (norm {n:.6g})", path)
+    return quaternion_to_rotation(q)
+
+
+def colmap_reconstruction(cameras: Cameras, names: Sequence[str], points: np.ndarray | None = None, colors: np.ndarray | None = None):
+    """A ``pycolmap.Reconstruction`` of Cameras (and sparse points with empty tracks).
 
     Cameras with identical K and size share one COLMAP camera (SIMPLE_PINHOLE when
-    ``fx == fy``, else PINHOLE). ``points (P, 3)`` and ``colors (P, 3)`` uint8, when given,
-    go to ``points3D.txt`` with empty tracks (no 2D observations are known). Each file is
-    written atomically. Skewed K cannot be represented and is refused.
+    ``fx == fy``, else PINHOLE), each with its trivial rig; each image its trivial frame.
+    Skewed K cannot be represented and is refused.
     """
-    folder = Path(folder)
+    import pycolmap
+
     Ks, Rs, ts, sizes = _flat(cameras)
     names = _check_names(names, len(Ks))
     if len(Ks) and np.abs(Ks[:, 0, 1]).max() > 1e-9:
         raise ValueError("COLMAP cannot store a skewed K")
-    cam_lines, cam_of = [], []
+    rec = pycolmap.Reconstruction()
     keys: dict[tuple, int] = {}
-    for K, size in zip(Ks, sizes):
+    for i, (name, K, R, t, size) in enumerate(zip(names, Ks, Rs, ts, sizes), 1):
+        if any(c.isspace() for c in name):
+            raise ValueError(f"COLMAP text models cannot store image names with spaces: {name!r}")
         key = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), round(size[0]), round(size[1]))
         if key not in keys:
             keys[key] = len(keys) + 1
             fx, fy, cx, cy, w, h = key
-            if fx == fy:
-                cam_lines.append(f"{keys[key]} SIMPLE_PINHOLE {w} {h} {fx!r} {cx!r} {cy!r}\n")
-            else:
-                cam_lines.append(f"{keys[key]} PINHOLE {w} {h} {fx!r} {fy!r} {cx!r} {cy!r}\n")
-        cam_of.append(keys[key])
-    img_lines = []
-    for i, (name, R, t, cid) in enumerate(zip(names, Rs, ts, cam_of), 1):
-        if any(c.isspace() for c in name):
-            raise ValueError(f"COLMAP text models cannot store image names with spaces: {name!r}")
-        q = rotation_to_quaternion(R)
-        img_lines.append(" ".join([str(i), *(repr(float(x)) for x in q), *(repr(float(x)) for x in t), str(cid), name]) + "\n\n")
+            model = "SIMPLE_PINHOLE" if fx == fy else "PINHOLE"
+            cam = pycolmap.Camera.create_from_model_name(keys[key], model, fx, w, h)
+            cam.params = [fx, cx, cy] if fx == fy else [fx, fy, cx, cy]
+            rec.add_camera_with_trivial_rig(cam)
+        image = pycolmap.Image(name=name, camera_id=keys[key], image_id=i)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(check_rotation(R, f"image {name!r}")), t))
     pts = np.zeros((0, 3)) if points is None else np.asarray(points, dtype=np.float64).reshape(-1, 3)
     cols = np.full((len(pts), 3), 128, dtype=np.uint8) if colors is None else np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
-    pt_lines = [f"{i} {p[0]!r} {p[1]!r} {p[2]!r} {c[0]} {c[1]} {c[2]} 0\n" for i, (p, c) in enumerate(zip(pts.tolist(), cols.tolist()), 1)]
-    write_text(folder / "cameras.txt", "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
-               f"# Number of cameras: {len(cam_lines)}\n" + "".join(cam_lines))
-    write_text(folder / "images.txt", "# Image list with two lines of data per image:\n#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
-               f"#   POINTS2D[] as (X, Y, POINT3D_ID)\n# Number of images: {len(img_lines)}\n" + "".join(img_lines))
-    write_text(folder / "points3D.txt", "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
-               f"# Number of points: {len(pt_lines)}\n" + "".join(pt_lines))
+    for p, c in zip(pts, cols):
+        rec.add_point3D(p, pycolmap.Track(), c)
+    return rec
+
+
+def write_colmap_text(folder: str | os.PathLike, cameras: Cameras, names: Sequence[str], points: np.ndarray | None = None, colors: np.ndarray | None = None) -> None:
+    """Write a COLMAP text model (``cameras.txt``, ``images.txt``, ``points3D.txt``) from Cameras.
+
+    pycolmap writes it (:func:`colmap_reconstruction`, 17 significant digits); the trivial
+    ``rigs.txt``/``frames.txt`` it adds are left out, so that every COLMAP version reads the
+    model (newer ones imply the trivial rigs and frames). Each file replaces its old version
+    atomically, once all are written.
+    """
+    folder = Path(folder)
+    rec = colmap_reconstruction(cameras, names, points, colors)
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".colmap-", dir=folder) as tmp:
+        rec.write_text(tmp)
+        for stem in _COLMAP_STEMS:
+            with atomic_path(folder / f"{stem}.txt") as out:
+                shutil.copyfile(Path(tmp) / f"{stem}.txt", out)
 
 
 def cameras_from_reconstruction(reconstruction: Any, dtype: torch.dtype = torch.float32) -> tuple[Cameras, list[str]]:
@@ -736,8 +722,7 @@ def cameras_from_reconstruction(reconstruction: Any, dtype: torch.dtype = torch.
         if not image.has_pose:
             continue
         cam = reconstruction.cameras[image.camera_id]
-        mid = int(cam.model.value)
-        if mid not in _COLMAP_PINHOLE_MODELS:
+        if cam.model.name not in _COLMAP_PINHOLE_MODELS:
             raise P2VError(f"image {image.name!r}: camera model {cam.model.name} is not a pinhole model; undistort first")
         pose = image.cam_from_world()
         Ks.append(np.asarray(cam.calibration_matrix(), dtype=np.float64))

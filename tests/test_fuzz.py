@@ -114,7 +114,7 @@ def test_split_json(text):
 
 
 _cameras_txt = "# Camera list\n1 SIMPLE_PINHOLE 512 512 560 256 256\n"
-_images_txt = "# Image list\n1 1 0 0 0 0 0 2 1 00.png\n\n2 0.99493668 0.10049866 0 0 0.1 0 2 1 01.png\n\n"
+_images_txt = "# Image list\n1 1 0 0 0 0 0 2 1 00.png\n256 256 1\n2 0.99493668 0.10049866 0 0 0.1 0 2 1 01.png\n250 260 1\n"  # COLMAP checks that a track's 2D points exist
 _points_txt = "# 3D points\n1 0.1 0.2 0.3 255 0 0 0.5 1 0 2 0\n"
 
 

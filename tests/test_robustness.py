@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from p2v.cli import main
@@ -250,3 +251,59 @@ def test_check_finds_a_missing_and_a_corrupt_file(data_root, tmp_path, capsys, w
 def test_check_refuses_what_is_not_a_data_root(tmp_path, capsys):
     assert main(["check", str(tmp_path), "--report", str(tmp_path / "check.json")]) == 2
     assert "no split file" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- COLMAP models through pycolmap
+
+
+def _cameras(n: int = 4):
+    import torch
+
+    from calib.cameras import r2n2_cameras
+
+    meta = np.array([[30.0 * i, 25.0 + i, 0.0, 0.8, 25.0] for i in range(n)])
+    return r2n2_cameras(meta, 137).to(torch.float64), [f"{i:02d}.png" for i in range(n)]
+
+
+@pytest.mark.parametrize("kind", ["text", "binary", "text with rigs and frames"])
+def test_colmap_models_of_every_kind_read_through_pycolmap(tmp_path, kind):
+    pycolmap = pytest.importorskip("pycolmap")
+    import torch
+
+    from calib.conversions import colmap_reconstruction, read_colmap_model, write_colmap_text
+
+    cams, names = _cameras()
+    points = np.random.default_rng(0).normal(size=(6, 3))
+    if kind == "text":
+        write_colmap_text(tmp_path, cams, names, points=points)
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["cameras.txt", "images.txt", "points3D.txt"]
+    else:
+        rec = colmap_reconstruction(cams, names, points=points)
+        (rec.write_binary if kind == "binary" else rec.write_text)(str(tmp_path))
+    model = read_colmap_model(tmp_path, dtype=torch.float64)
+    assert model.names == names and model.models == ["SIMPLE_PINHOLE"] * 4 and np.allclose(model.points, points)
+    for a, b in ((model.cameras.K, cams.K), (model.cameras.R, cams.R), (model.cameras.t, cams.t)):
+        assert torch.allclose(a, b, atol=1e-6)  # float32 cameras, re-orthonormalised
+    assert pycolmap.Reconstruction(str(tmp_path)).num_images() == 4
+
+
+def test_malformed_colmap_models_are_one_line_errors_naming_the_file(tmp_path):
+    pytest.importorskip("pycolmap")
+    from calib.conversions import colmap_reconstruction, read_colmap_model, write_colmap_text
+
+    cams, names = _cameras()
+    write_colmap_text(tmp_path, cams, names)
+    images = (tmp_path / "images.txt").read_text()
+    line = next(x for x in images.splitlines() if x.endswith("01.png"))
+    tok = line.split()
+    (tmp_path / "images.txt").write_text(images.replace(line, " ".join([tok[0], "abc", *tok[2:]])))
+    with pytest.raises(P2VError, match=r"images\.txt: COLMAP cannot read it, malformed or truncated \(.*Check failed") as e:
+        read_colmap_model(tmp_path)
+    assert "\n" not in str(e.value)
+    binary = tmp_path / "bin"
+    binary.mkdir()
+    colmap_reconstruction(cams, names, points=np.zeros((3, 3))).write_binary(str(binary))
+    data = (binary / "points3D.bin").read_bytes()
+    (binary / "points3D.bin").write_bytes(data[:-7])
+    with pytest.raises(P2VError, match=r"points3D\.bin: truncated"):  # checked before pycolmap, which would allocate what the counts claim
+        read_colmap_model(binary)
