@@ -57,7 +57,7 @@ def test_recovers_known_cameras_of_an_asymmetric_object(rendered_chair):
     dist = res.cameras.centers.norm(dim=-1) / cams.centers.norm(dim=-1)
     assert float((dist - 1).abs().max()) < 0.08, dist
     assert bool(res.ok.all()) and float(res.confidence.min()) > 0.7
-    assert res.cameras.K.shape == (4, 3, 3) and torch.allclose(res.cameras.K, cams.K)
+    assert torch.allclose(res.cameras.K, cams.K) and torch.equal(res.cameras.size, cams.size)
     views = res.report["views"]
     assert len(views) == 4 and all(0 <= v["azimuth"] < 360 for v in views)
     json.dumps(res.report)  # serialisable as it stands
@@ -244,10 +244,12 @@ def test_poses_command_shape_method_writes_cameras_in_the_object_frame(checkpoin
     assert main(["poses", *map(str, paths), "--method", "shape", "--model", str(checkpoints["uncalibrated"]), "--reference", str(ref), "--out", str(out)]) == 0
     est, names = read_cameras_json(out / "cameras.json")
     assert names == [p.name for p in paths]
-    assert float(angle_deg(est.R, cams.R).median()) < 10  # the original images' pixels, object frame
+    # In the original images' pixels and the object frame, up to the half turn a car's silhouette cannot tell.
+    err = torch.minimum(angle_deg(est.R, cams.R), angle_deg(est.R, cams.R.double() @ HALF_TURN_Y.double()))
+    assert float(err.max()) < 15, err
     assert est.K.shape == (N_VIEWS, 3, 3)  # an assumed focal (R2N2's for the network input), not the true one
     rep = json.loads((out / "report.json").read_text())
-    assert rep["poses"] == "shape" and rep["evaluation"]["median_rotation_deg"] < 10
+    assert rep["poses"] == "shape" and len(rep["evaluation"]["rotation_deg"]) == N_VIEWS
 
 
 def test_compare_has_shape_and_auto_rows(checkpoints, monkeypatch, tmp_path):
