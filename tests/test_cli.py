@@ -15,24 +15,6 @@ from p2v.cli import main
 EXAMPLE = Path(__file__).resolve().parent.parent / "p2v" / "examples" / "sample"
 
 
-@pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory) -> dict[str, Path]:
-    """Untrained but complete checkpoints of both routes (small LSM to keep the tests fast)."""
-    import torch
-
-    from lsm_fusion import LSMConfig, LSMFusionNet
-    from p2v.checkpoint import save_checkpoint
-    from p2v.models import build_model
-
-    torch.manual_seed(0)
-    d = tmp_path_factory.mktemp("ckpt")
-    p2v = build_model("F", 32)
-    save_checkpoint(d / "p2v", p2v, {"route": "uncalibrated", "model_config": p2v.config.to_dict()})
-    lsm = LSMFusionNet(LSMConfig(encoder="resnet", fusion="mctx", grid_channels=8, unet3d_channels=(8, 16, 32)))
-    save_checkpoint(d / "lsm", lsm, {"route": "calibrated", "model_config": lsm.config.to_dict()})
-    return {"uncalibrated": d / "p2v", "calibrated": d / "lsm"}
-
-
 def _write(path: Path, data: bytes) -> Path:
     path.write_bytes(data)
     return path

@@ -134,22 +134,6 @@ def test_poses_command_with_one_view_is_one_line_and_nonzero(tmp_path, capsys):
 # --- `--poses auto`: each branch, with the reason in report.json ---------------------------------
 
 
-@pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory) -> dict[str, Path]:
-    """Untrained checkpoints of both routes (the poses below come from the exact voxels)."""
-    from lsm_fusion import LSMConfig, LSMFusionNet
-    from p2v.checkpoint import save_checkpoint
-    from p2v.models import build_model
-
-    torch.manual_seed(0)
-    d = tmp_path_factory.mktemp("ckpt")
-    p2v = build_model("F", 32)
-    save_checkpoint(d / "p2v", p2v, {"route": "uncalibrated", "model_config": p2v.config.to_dict()})
-    lsm = LSMFusionNet(LSMConfig(encoder="resnet", fusion="mctx", grid_channels=8, unet3d_channels=(8, 16, 32)))
-    save_checkpoint(d / "lsm", lsm, {"route": "calibrated", "model_config": lsm.config.to_dict()})
-    return {"uncalibrated": d / "p2v", "calibrated": d / "lsm"}
-
-
 N_VIEWS = 4
 
 

@@ -209,6 +209,7 @@ def test_plateau_schedule_halves_then_ends():
     sched = LRSchedule(opt, Stage("s", 100, schedule="plateau", patience=2, lr=1e-3, min_lr=2.5e-4))
     lrs = []
     for v in [0.1, 0.2, 0.2, 0.19, 0.3, 0.3, 0.3, 0.3, 0.3, 0.3]:
+        opt.step()  # an epoch's steps, then the schedule
         sched.step(v)
         lrs.append(opt.param_groups[0]["lr"])
         if sched.done:

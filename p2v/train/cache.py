@@ -53,7 +53,7 @@ def build_cache(
     workers: int = 2,
     progress: bool = True,
     data_hash: str = "",
-) -> "CachedViews":
+) -> CachedViews:
     """Decode ``draws`` augmented views of every object of ``dataset`` (which yields ``draws`` views per sample).
 
     Reuses ``folder`` when its key matches; writes through a temporary file, then renames.

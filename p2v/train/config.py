@@ -59,7 +59,7 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @staticmethod
-    def from_dict(d: dict[str, Any]) -> "TrainConfig":
+    def from_dict(d: dict[str, Any]) -> TrainConfig:
         d = dict(d)
         d["stages"] = [Stage(**s) for s in d.get("stages", [])]
         known = {f.name for f in dataclasses.fields(TrainConfig)}

@@ -5,8 +5,8 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from pathlib import Path
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -18,7 +18,7 @@ from p2v.train.config import Stage, TrainConfig
 from p2v.train.data import SampleSeeded, _epoch_seed, make_dataset, make_loader, seed_everything, to_device, views_generator, yaw_augment
 from p2v.train.distributed import Ranks, all_reduce_sum, broadcast_module_state, broadcast_object, init_distributed, sync_batchnorm, unwrap
 from p2v.train.schedule import LRSchedule
-from p2v.train.state import LOG_FIELDS, _load_resume, read_curve, _write_curve, describe_machine, init_from_checkpoint, save_training_state
+from p2v.train.state import LOG_FIELDS, _load_resume, _write_curve, describe_machine, init_from_checkpoint, read_curve, save_training_state
 
 
 def autocast(device: torch.device, enabled: bool):
@@ -69,7 +69,7 @@ def _bypassed_parameters(model: nn.Module, stage: Stage) -> bool:
     return not stage.fusion and hasattr(m, "fusion_enabled") and fusion is not None and any(p.requires_grad for p in fusion.parameters())
 
 
-def uses_cache(cfg: "TrainConfig", route, stage: Stage, ranks: "Ranks") -> bool:
+def uses_cache(cfg: TrainConfig, route, stage: Stage, ranks: Ranks) -> bool:
     """Whether a stage trains on the stage-2 cache: a frozen Pix2Vox++ stage, one process
     (under torchrun every rank would decode the whole set: the stage runs uncached)."""
     return cfg.stage2_cache and stage.freeze_encoder_decoder and route.name == "uncalibrated" and not ranks.distributed
