@@ -49,12 +49,11 @@ def _read(path: Path) -> np.ndarray:
 
 
 def iou_at(prob: np.ndarray, gts: np.ndarray, threshold: float) -> np.ndarray:
-    """IoU of ``prob >= threshold`` against each of ``gts`` (N, R, R, R) bool: (N,) float64."""
-    pred = (prob >= threshold).reshape(1, -1)
-    g = gts.reshape(gts.shape[0], -1)
-    inter = (pred & g).sum(1)
-    union = (pred | g).sum(1)
-    return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+    """IoU of ``prob >= threshold`` against each of ``gts`` (N, R, R, R) bool: (N,), by :func:`p2v.metrics.iou`."""
+    from p2v.metrics import iou
+
+    pred = np.broadcast_to(prob, gts.shape).copy()  # one grid against N
+    return iou(pred, gts, thresholds=(threshold,))[:, 0].numpy().astype(np.float64)
 
 
 @dataclass
