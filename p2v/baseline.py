@@ -14,9 +14,9 @@ network's prediction. The floor is the same at every view count: it sees no view
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 
@@ -73,7 +73,7 @@ class CategoryMeanBaseline:
         resolution: int = 32,
         categories: Iterable[str] | None = None,
         threshold: float | None = None,
-    ) -> "CategoryMeanBaseline":
+    ) -> CategoryMeanBaseline:
         """Mean grids from the train split; thresholds from val (``threshold`` fixes one for all)."""
         root = Path(root)
         train = _voxel_files(root, "train", resolution, split_file, categories)
