@@ -102,7 +102,7 @@ def compare(cfg: CompareConfig, progress: bool = True, predictions=None) -> dict
     from p2v.grid import GridPlacement
     from p2v.metrics import MetricAccumulator, fscore, iou
     from p2v.routes import get_route
-    from p2v.synth import CATEGORIES
+    from p2v.synth.categories import SYNSET_NAMES  # the 13 and the held-out categories
 
     bad = [r for r in cfg.routes if r not in ROUTES]
     if bad:
@@ -125,7 +125,7 @@ def compare(cfg: CompareConfig, progress: bool = True, predictions=None) -> dict
     ds = R2N2Dataset(cfg.data, split=cfg.subset, n_views=views[-1], resolution=resolution, split_file=cfg.split_file, categories=cfg.categories, preprocess=pre, random_views=False, max_objects_per_category=cfg.max_objects_per_category)
     if len(ds) == 0:
         raise P2VError(f"the {cfg.subset} split is empty", cfg.data)
-    acc = MetricAccumulator(taxonomy_names=dict(CATEGORIES))
+    acc = MetricAccumulator(taxonomy_names=SYNSET_NAMES)
     seconds: dict[tuple[str, int], float] = defaultdict(float)
     pose_seconds: dict[int, float] = defaultdict(float)
     failed: dict[tuple[str, int], int] = defaultdict(int)

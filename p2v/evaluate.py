@@ -76,9 +76,9 @@ def evaluate(model: nn.Module, route, dataset, cfg: EvalConfig, device: torch.de
     device = torch.device(device)
     model = inference_model(model, device, cfg.bf16, cfg.fast)
     loader = skip_bad_samples(DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers, collate_fn=collate), dataset)
-    from p2v.synth import CATEGORIES
+    from p2v.synth.categories import SYNSET_NAMES  # the 13 and the held-out categories
 
-    acc = MetricAccumulator(taxonomy_names=dict(CATEGORIES))
+    acc = MetricAccumulator(taxonomy_names=SYNSET_NAMES)
     counts = tuple(sorted(set(cfg.view_counts)))
     seconds = 0.0
     n_samples = 0

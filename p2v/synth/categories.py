@@ -1,4 +1,10 @@
-"""Parametric generators for the 13 ShapeNet categories of the R2N2 benchmark.
+"""Parametric generators for the 13 ShapeNet categories of the R2N2 benchmark, and 5 held out.
+
+:data:`CATEGORIES` are the 13 R2N2 categories (what ``p2v render`` draws by default and the
+models are trained on). :data:`HELDOUT_CATEGORIES` are 5 other ShapeNetCore categories
+(bathtub, bed, bottle, guitar, mug) that no default data set contains: render them
+(``p2v render --categories heldout``) to measure how a trained model transfers to
+categories it never saw.
 
 Each generator draws a random member of its class from primitives (:mod:`p2v.synth.shapes`)
 in rough metric units (+Y up, floor at y = 0 for furniture, forward along +Z) and
@@ -10,6 +16,7 @@ texture, drawn from a random stream separate from the geometry's.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 
 import numpy as np
@@ -34,24 +41,63 @@ CATEGORIES: list[tuple[str, str]] = [
     ("04401088", "telephone"),
     ("04530566", "watercraft"),
 ]
+# ShapeNetCore categories outside the 13 (ShapeNetCore v1 synset ids), for transfer tests:
+# never in a default data set, never in the bundled models' training data.
+HELDOUT_CATEGORIES: list[tuple[str, str]] = [
+    ("02808440", "bathtub"),
+    ("02818832", "bed"),
+    ("02876657", "bottle"),
+    ("03467517", "guitar"),
+    ("03797390", "mug"),
+]
+ALL_CATEGORIES: list[tuple[str, str]] = CATEGORIES + HELDOUT_CATEGORIES  # the order of every data set's categories
 # The official ShapeNet.json's taxonomy names (Pix2Vox), where they differ from the above.
 OFFICIAL_NAMES = {"02691156": "aeroplane"}
-_ALIASES = {"aeroplane": "02691156", "plane": "02691156", "monitor": "03211117", "loudspeaker": "03691459", "phone": "04401088", "boat": "04530566", "vessel": "04530566"}
-SYNSET_NAMES = dict(CATEGORIES)
+_ALIASES = {
+    "aeroplane": "02691156",
+    "plane": "02691156",
+    "monitor": "03211117",
+    "loudspeaker": "03691459",
+    "phone": "04401088",
+    "boat": "04530566",
+    "vessel": "04530566",
+    "bath": "02808440",
+    "tub": "02808440",
+}
+# Keywords of :func:`resolve_categories`: the default 13 and the held-out 5.
+CATEGORY_SETS = {"all": CATEGORIES, "heldout": HELDOUT_CATEGORIES, "held-out": HELDOUT_CATEGORIES}
+SYNSET_NAMES = dict(ALL_CATEGORIES)
 
 
 def resolve_category(category: str) -> str:
-    """Synset id of a category given by synset id, name or alias (case-insensitive)."""
+    """Synset id of a category given by synset id, name or alias (case-insensitive), held-out ones included."""
     key = str(category).strip().lower()
     if key in SYNSET_NAMES:
         return key
-    for sid, name in CATEGORIES:
+    for sid, name in ALL_CATEGORIES:
         if key == name:
             return sid
     if key in _ALIASES:
         return _ALIASES[key]
-    known = ", ".join(f"{s} ({n})" for s, n in CATEGORIES)
+    known = ", ".join(f"{s} ({n})" for s, n in ALL_CATEGORIES)
     raise P2VError(f"unknown category {category!r}; known: {known}")
+
+
+def resolve_categories(text: str) -> tuple[str, ...]:
+    """Synset ids of a comma-separated list of categories and keywords, duplicates dropped.
+
+    ``all`` stands for the 13 R2N2 categories, ``heldout`` (or ``held-out``) for
+    :data:`HELDOUT_CATEGORIES`; the rest go through :func:`resolve_category`. The ids come
+    in the order given (data sets order them by :data:`ALL_CATEGORIES`).
+    """
+    out: list[str] = []
+    for token in str(text).split(","):
+        key = token.strip().lower()
+        if key in CATEGORY_SETS:
+            out.extend(s for s, _ in CATEGORY_SETS[key])
+        elif key:
+            out.append(resolve_category(token.strip()))
+    return tuple(dict.fromkeys(out))
 
 
 class Parts:
@@ -472,7 +518,7 @@ def lamp(P: Parts) -> None:
         for k in range(1, 6):
             a = math.pi / 2 * k / 5
             pts.append(np.array([0, bt + R_arc * 1.6 * math.sin(a), R_arc * (1 - math.cos(a))]))
-        for a, b in zip(pts[:-1], pts[1:]):
+        for a, b in itertools.pairwise(pts):
             P.capsule(a, b, sr, "stem")
         top = pts[-1]
         shade_dir = np.array([0, -1.0, 0.0])
@@ -652,6 +698,324 @@ def watercraft(P: Parts) -> None:
             P.cyl([0, y, 0.15], [0, y + P.u(0.1, 0.2), 0.15], 0.004, "mast")
 
 
+# --------------------------------------------------------------------------- held-out categories
+# Not among the 13 (HELDOUT_CATEGORIES): same conventions, for transfer to unseen categories.
+
+
+def _ring(P: Parts, a: float, b: float, n: int, y0: float, heights, thick: float, group: str) -> list[np.ndarray]:
+    """``n`` upright staves of thickness ``thick`` along the ellipse ``(a, b)`` (outer semi-axes) in the XZ plane.
+
+    Stave ``k`` spans ``y0`` to ``heights(angle)`` (angle of its middle); a hollow oval wall,
+    since there is no CSG. Returns the staves' top midpoints (on the wall's centreline).
+    """
+    ac, bc = a - thick / 2, b - thick / 2
+    tops = []
+    for k in range(n):
+        t0, t1 = 2 * math.pi * k / n, 2 * math.pi * (k + 1) / n
+        p0 = np.array([ac * math.cos(t0), bc * math.sin(t0)])
+        p1 = np.array([ac * math.cos(t1), bc * math.sin(t1)])
+        mid, seg = (p0 + p1) / 2, p1 - p0
+        top = float(heights((t0 + t1) / 2))
+        R = rotation("y", -math.atan2(seg[1], seg[0]))
+        P.box([mid[0], (y0 + top) / 2, mid[1]], [float(np.linalg.norm(seg)) + thick * 0.6, top - y0, thick], group, R=R)
+        tops.append(np.array([mid[0], top, mid[1]]))
+    return tops
+
+
+def bathtub(P: Parts) -> None:
+    # Long axis along X, the open top up; floor at y = 0.
+    L, W = P.u(1.4, 1.8), P.u(0.65, 0.85)
+    kind = P.pick(["built-in", "built-in", "freestanding", "clawfoot"])
+    wt = P.u(0.04, 0.08)
+    end = P.pick([-1.0, 1.0])  # the end with the tap
+    if kind == "built-in":  # rectangular: a floor slab and four walls (a real hollow)
+        H, tb = P.u(0.45, 0.6), P.u(0.05, 0.1)
+        r = P.u(0.005, 0.02)
+        P.box([0, tb / 2, 0], [L, tb, W], "tub", r=r)
+        front = "panel" if P.chance(0.5) else "tub"
+        for sz in (-1, 1):
+            P.box([0, H / 2, sz * (W / 2 - wt / 2)], [L, H, wt], front if sz > 0 else "tub", r=r)
+        for sx in (-1, 1):
+            P.box([sx * (L / 2 - wt / 2), H / 2, 0], [wt, H, W], "tub", r=r)
+        if P.chance(0.6):  # wider rim on top of the walls
+            lip, rt = P.u(0.01, 0.04), P.u(0.015, 0.03)
+            for sz in (-1, 1):
+                P.box([0, H - rt / 2, sz * (W / 2 - wt / 2)], [L + 2 * lip, rt, wt + 2 * lip], "rim", r=0.005)
+            for sx in (-1, 1):
+                P.box([sx * (L / 2 - wt / 2), H - rt / 2, 0], [wt + 2 * lip, rt, W + 2 * lip], "rim", r=0.005)
+        if P.chance(0.5):  # sloped back rest at the far end from the tap
+            sl = P.u(0.15, 0.3)
+            pb = np.array([-end * (L / 2 - wt - sl), tb])
+            pt = np.array([-end * (L / 2 - wt), H - 0.03])
+            (dx, dy), (cx, cy) = pt - pb, (pb + pt) / 2
+            P.box([cx, cy, 0], [0.04, math.hypot(dx, dy), W - 2 * wt], "tub", R=rotation("z", math.atan2(-dx, dy)))
+        top, xe = H, end * (L / 2 - wt / 2)
+        P.cyl([xe - end * P.u(0.12, 0.2), tb, 0], [xe - end * 0.15, tb + 0.003, 0], 0.022, "tap")  # drain
+    else:  # oval tub of staves over a rounded underside
+        a, b = L / 2, W / 2
+        H = P.u(0.55, 0.72)
+        db = P.u(0.04, 0.08)
+        lift = P.u(0.08, 0.18)
+        profile = P.pick(["flat", "slipper", "double"])
+        if kind == "clawfoot":
+            base = P.u(0.08, 0.15)
+        else:
+            base = P.u(0.0, 0.12)
+        yb = base + db
+
+        def heights(t: float) -> float:
+            c = math.cos(t)
+            if profile == "slipper":
+                return H + lift * max(0.0, -end * c) ** 3
+            if profile == "double":
+                return H + lift * abs(c) ** 3
+            return H
+
+        tops = _ring(P, a, b, 28, yb - 0.005, heights, wt, "tub")
+        P.ellipsoid([0, yb, 0], [a, db, b], "tub")
+        if P.chance(0.6):  # rolled rim
+            rr = wt * P.u(0.55, 0.8)
+            for p, q in zip(tops, tops[1:] + tops[:1]):
+                P.capsule(p, q, rr, "rim")
+        if kind == "clawfoot":
+            fr = P.u(0.025, 0.04)
+            style = P.pick(["ball", "ball", "block"])
+            for sx in (-1, 1):
+                for sz in (-1, 1):
+                    x, z = sx * a * 0.68, sz * b * 0.55
+                    yu = yb - db * math.sqrt(max(0.0, 1 - 0.68**2 - 0.55**2)) + 0.02
+                    if style == "ball":
+                        P.cone([x * 1.08, fr * 0.8, z * 1.08], [x, yu, z], fr * 0.6, fr, "feet")
+                        P.sphere([x * 1.08, fr * 0.8, z * 1.08], fr * 0.8, "feet")
+                    else:
+                        P.box([x, yu / 2, z], [fr * 2, yu, fr * 2.5], "feet", r=0.005)
+        elif base > 0:  # plinth
+            P.box([0, (base + db * 0.5) / 2, 0], [L * 0.55, base + db * 0.5, W * 0.5], "feet", r=P.u(0.005, 0.03))
+        top, xe = H, end * (a - wt / 2)
+    if P.chance(0.7):  # tap on the rim of one end: spout and two handles
+        sh = P.u(0.08, 0.16)
+        P.capsule([xe, top, 0], [xe, top + sh, 0], 0.012, "tap")
+        P.capsule([xe, top + sh, 0], [xe - end * P.u(0.08, 0.15), top + sh, 0], 0.012, "tap")
+        for sz in (-1, 1):
+            P.sphere([xe, top + 0.03, sz * P.u(0.06, 0.09)], 0.02, "tap")
+
+
+def bed(P: Parts) -> None:
+    # Width along X, headboard at -Z, foot at +Z; floor at y = 0.
+    W, L = P.u(0.9, 2.0), P.u(1.95, 2.2)
+    leg_h = P.u(0.08, 0.3) if P.chance(0.7) else 0.0
+    fh = P.u(0.12, 0.3)
+    P.box([0, leg_h + fh / 2, 0], [W, fh, L], "frame", r=P.u(0.0, 0.02))
+    yf = leg_h + fh
+    if leg_h > 0:
+        lt = P.u(0.04, 0.09)
+        inset = P.u(0.0, 0.08)
+        corners = [(sx * (W / 2 - lt / 2 - inset), sz * (L / 2 - lt / 2 - inset)) for sx in (-1, 1) for sz in (-1, 1)]
+        if W > 1.4 and P.chance(0.5):  # middle legs of a wide bed
+            corners += [(0.0, sz * (L / 2 - lt / 2 - inset)) for sz in (-1, 1)]
+        _legs(P, corners, leg_h + fh / 2, P.pick(["box", "round", "tapered"]), lt, taper=P.u(0.5, 0.9))
+    # Mattress, sunk a little into the frame, bedding and pillows.
+    mi, mt = P.u(0.0, 0.04), P.u(0.15, 0.3)
+    sink = fh * P.u(0.0, 0.5)
+    ym = yf - sink + mt
+    P.box([0, ym - mt / 2, 0], [W - 2 * mi, mt, L - 2 * mi], "mattress", r=P.u(0.02, 0.06))
+    if P.chance(0.6):  # duvet over the foot end, hanging over the sides
+        bt, lb = P.u(0.03, 0.06), (L - 2 * mi) * P.u(0.55, 0.8)
+        drop = mt * P.u(0.4, 0.8) + bt
+        P.box([0, ym + bt - drop / 2, L / 2 - mi - lb / 2 + 0.02], [W - 2 * mi + 0.04, drop, lb + 0.04], "bedding", r=bt * 0.45)
+    n = 1 if W < 1.3 or P.chance(0.2) else 2
+    ph, pd = P.u(0.08, 0.16), P.u(0.32, 0.5)
+    pw = (W - 2 * mi) / n * P.u(0.75, 0.9)
+    for k in range(n):
+        x = -(W - 2 * mi) / 2 + (k + 0.5) * (W - 2 * mi) / n
+        P.box([x, ym + ph / 2 - 0.02, -L / 2 + mi + pd / 2 + 0.05], [pw, ph, pd], "pillows", r=ph * 0.45)
+
+    def board(z: float, top: float, style: str, t: float) -> None:
+        if style == "panel":
+            P.box([0, top / 2, z], [W + 0.04, top, t], "boards", r=P.u(0.0, t * 0.45))
+        elif style == "arched":
+            arch = min(P.u(0.08, 0.25), top * 0.4)
+            P.box([0, (top - arch) / 2, z], [W + 0.04, top - arch, t], "boards", r=0.005)
+            P.ellipsoid([0, top - arch, z], [W / 2 + 0.02, arch, t / 2], "boards")
+        else:  # posts, rails and slats
+            pt = max(t, 0.05)
+            for sx in (-1, 1):
+                P.box([sx * (W / 2 + pt / 2), (top + 0.05) / 2, z], [pt, top + 0.05, pt], "boards", r=0.005)
+            rh = P.u(0.04, 0.08)
+            P.box([0, top - rh / 2, z], [W, rh, t * 0.8], "boards")
+            lo = max(yf - 0.05, 0.05)
+            P.box([0, lo + rh / 2, z], [W, rh, t * 0.8], "boards")
+            k = int(P.rng.integers(3, 9))
+            for i in range(k):
+                P.box([-W / 2 + (i + 0.5) * W / k, (lo + top) / 2, z], [W / k * 0.4, top - lo, t * 0.5], "slats")
+
+    ht = P.u(0.03, 0.09)
+    board(-L / 2 - ht / 2, ym + P.u(0.25, 0.8), P.pick(["panel", "panel", "arched", "slats"]), ht)
+    if P.chance(0.45):  # footboard
+        board(L / 2 + ht / 2, max(ym + P.u(-0.05, 0.3), yf + 0.1), P.pick(["panel", "arched", "slats"]), ht)
+    if P.chance(0.12):  # four-poster
+        ph = P.u(1.8, 2.2)
+        pr = P.u(0.02, 0.04)
+        for sx in (-1, 1):
+            for sz in (-1, 1):
+                P.cyl([sx * (W / 2 + pr), 0, sz * (L / 2 + pr)], [sx * (W / 2 + pr), ph, sz * (L / 2 + pr)], pr, "posts")
+        if P.chance(0.6):  # canopy frame
+            for sx in (-1, 1):
+                P.box([sx * (W / 2 + pr), ph - 0.02, 0], [0.04, 0.04, L + 4 * pr], "posts")
+            for sz in (-1, 1):
+                P.box([0, ph - 0.02, sz * (L / 2 + pr)], [W + 4 * pr, 0.04, 0.04], "posts")
+
+
+def bottle(P: Parts) -> None:
+    H = P.u(0.18, 0.34)
+    kind = P.pick(["round", "round", "square", "flask"])
+    rb = H * P.u(0.11, 0.19)
+    hb = H * P.u(0.45, 0.7)
+    rn = max(rb * P.u(0.22, 0.4), 0.009)
+    # Body: half extents (hx, hz) of its top, where the shoulder starts.
+    if kind == "round":
+        hx = hz = rb
+        if P.chance(0.5):  # bevelled foot
+            bev = P.u(0.005, 0.015)
+            P.cone([0, 0, 0], [0, bev, 0], rb * P.u(0.85, 0.95), rb, "body")
+            P.cyl([0, bev, 0], [0, hb, 0], rb, "body")
+        else:
+            P.cyl([0, 0, 0], [0, hb, 0], rb, "body")
+    else:
+        hx, hz = (rb, rb * P.u(0.6, 1.0)) if kind == "square" else (rb * 1.25, rb * P.u(0.45, 0.6))
+        P.box([0, hb / 2, 0], [2 * hx, hb, 2 * hz], "body", r=min(hx, hz) * (P.u(0.05, 0.3) if kind == "square" else 0.9))
+    sh = H * P.u(0.08, 0.2)
+    if P.chance(0.5):
+        P.cone([0, hb, 0], [0, hb + sh, 0], min(hx, hz), rn, "body")
+        y0 = hb + sh * 0.9
+    else:
+        P.ellipsoid([0, hb, 0], [hx, sh, hz], "body")
+        y0 = hb + sh * 0.7
+    yt = max(H, hb + sh + 0.02)
+    P.cone([0, y0, 0], [0, yt, 0], rn, rn * P.u(0.8, 1.0), "body")  # neck
+    if P.chance(0.6):  # lip
+        P.torus([0, yt - 0.004, 0], rn * 0.95, P.u(0.0025, 0.005), "body")
+    closure = P.pick(["cap", "cap", "cork", "none"])
+    if closure == "cap":
+        cl = P.u(0.012, 0.03)
+        P.cyl([0, yt - cl * 0.4, 0], [0, yt + cl * 0.6, 0], rn * P.u(1.08, 1.25), "cap")
+    elif closure == "cork":
+        P.cyl([0, yt - 0.01, 0], [0, yt + P.u(0.005, 0.02), 0], rn * 0.8, "cap")
+    if P.chance(0.6):  # label
+        y1 = hb * P.u(0.1, 0.35)
+        y2 = hb * P.u(0.6, 0.9)
+        if kind == "round":
+            P.cyl([0, y1, 0], [0, y2, 0], rb * 1.006, "label")
+        else:
+            P.box([0, (y1 + y2) / 2, hz + 0.001], [2 * hx * 0.8, y2 - y1, 0.002], "label")
+
+
+def guitar(P: Parts) -> None:
+    # Upright: the neck along +Y, body at the bottom (y = 0), the soundboard facing +Z.
+    kind = P.pick(["acoustic", "acoustic", "classical", "electric"])
+    electric = kind == "electric"
+    L = P.u(0.95, 1.1) if not electric else P.u(0.95, 1.05)
+    rl = P.u(0.16, 0.2) if not electric else P.u(0.14, 0.17)  # lower bout radius
+    ru = rl * P.u(0.72, 0.85)  # upper bout
+    yl = rl
+    yu = yl + (rl + ru) * P.u(0.55, 0.68)
+    bl = yu + ru  # body length
+    d = P.u(0.08, 0.12) if not electric else P.u(0.035, 0.05)
+    if electric:  # flat slab, asymmetric double cutaway
+        off = P.u(-0.03, 0.03)
+        for y, r, x in ((yl, rl, 0.0), (yu, ru, off)):
+            P.cyl([x, y, -d / 2], [x, y, d / 2], r, "body")
+        for sx in (-1, 1):  # horns
+            c = [sx * ru * 0.62 + off, yu + ru * P.u(0.55, 0.9), 0]
+            P.ellipsoid(c, [ru * 0.3, ru * 0.75, d / 2], "body", R=rotation("z", -sx * 0.25))
+    else:
+        for y, r in ((yl, rl), (yu, ru)):
+            if P.chance(0.75):
+                P.cyl([0, y, -d / 2], [0, y, d / 2], r, "body")
+            else:  # rounded edges
+                P.ellipsoid([0, y, 0], [r, r * P.u(1.0, 1.08), d / 2], "body")
+                P.cyl([0, y, -d * 0.3], [0, y, d * 0.3], r * 0.97, "body")
+    top = d / 2
+    # Neck, fretboard, head and tuning pegs.
+    nw, nt = (P.u(0.05, 0.06) if kind == "classical" else P.u(0.042, 0.052)), P.u(0.02, 0.028)
+    hl = P.u(0.14, 0.2)
+    y0, y1 = bl - P.u(0.04, 0.08), L - hl
+    zn = top - nt * 0.2
+    P.box([0, (y0 + y1) / 2, zn], [nw, y1 - y0, nt], "neck", r=0.004)
+    fb0 = yu + ru * 0.25 if not electric else bl - 0.02
+    P.box([0, (fb0 + y1) / 2, max(top, zn + nt / 2) + 0.003], [nw * 0.98, y1 - fb0, 0.006], "fretboard")
+    a = P.u(0.12, 0.3) if not electric else P.u(0.0, 0.1)
+    Rh = rotation("x", -a)
+    base = np.array([0, y1 - 0.005, zn])
+    hw = nw * P.u(1.35, 1.8) if not electric else nw * P.u(1.1, 1.4)
+    P.box(base + Rh @ np.array([0, hl / 2, 0]), [hw, hl, P.u(0.014, 0.02)], "head", R=Rh, r=0.004)
+    sides = [(sx, j / 3) for sx in (-1, 1) for j in range(3)] if not electric else [(P.pick([-1, 1]), j / 6) for j in range(6)]
+    for sx, f in sides:
+        p = base + Rh @ np.array([sx * hw / 2, hl * (0.2 + 0.75 * f), 0])
+        P.cyl(p - [sx * 0.005, 0, 0], p + [sx * 0.018, 0, 0], 0.0035, "pegs")
+        P.ellipsoid(p + [sx * 0.024, 0, 0], [0.008, 0.011, 0.004], "pegs", R=Rh)
+    # Soundboard details.
+    if electric:
+        for k in range(int(P.rng.integers(1, 4))):
+            P.box([0, yl + rl * (0.25 + 0.35 * k), top + 0.004], [0.075, 0.022, 0.008], "pickups", r=0.002)
+        P.box([0, yl - rl * 0.1, top + 0.004], [0.08, 0.03, 0.008], "bridge", r=0.002)
+        for k in range(int(P.rng.integers(2, 5))):
+            P.cyl([rl * 0.55, yl - rl * 0.25 + 0.045 * k, top], [rl * 0.55, yl - rl * 0.25 + 0.045 * k, top + 0.014], 0.009, "pickups")
+    else:
+        hole = ru * P.u(0.28, 0.38)
+        P.cyl([0, yu - ru * 0.3, top - 0.001], [0, yu - ru * 0.3, top + 0.0015], hole, "soundhole")
+        if P.chance(0.5):  # rosette
+            P.torus([0, yu - ru * 0.3, top], hole * 1.15, 0.004, "bridge", R=rotation("x", math.pi / 2))
+        P.box([0, yl + rl * 0.05, top + 0.004], [rl * P.u(0.6, 0.85), P.u(0.025, 0.04), 0.01], "bridge", r=0.003)
+
+
+def mug(P: Parts) -> None:
+    r, h = P.u(0.035, 0.05), P.u(0.07, 0.12)
+    shape = P.pick(["straight", "straight", "tapered", "conical", "bellied"])
+    r_bot = r
+    if shape == "tapered":  # narrow foot
+        r_bot = r * P.u(0.7, 0.88)
+    elif shape == "conical":  # wide foot
+        r_bot = r * P.u(1.1, 1.25)
+    if shape == "bellied":
+        P.cyl([0, 0, 0], [0, h, 0], r * 0.88, "body")
+        P.ellipsoid([0, h * 0.45, 0], [r, h * 0.38, r], "body")
+        r_bot = r_top = r * 0.88
+    else:
+        P.cone([0, 0, 0], [0, h, 0], r_bot, r, "body")
+        r_top = r
+    if P.chance(0.4):  # foot ring
+        P.cyl([0, 0, 0], [0, P.u(0.004, 0.01), 0], r_bot * 1.03, "body")
+    if P.chance(0.5):  # rounded rim
+        rim = P.u(0.002, 0.004)
+        P.torus([0, h, 0], r_top - rim, rim, "body")
+    if P.chance(0.8):  # the inside seen from above, as a disc (no CSG)
+        P.cyl([0, h - 0.002, 0], [0, h + 0.0008, 0], r_top - P.u(0.003, 0.006), "inside")
+    # Handle on +X: the body's smallest radius over its height range, so it always enters the body.
+    yc = h * P.u(0.45, 0.6)
+    hh = min(h * P.u(0.25, 0.35), h * 0.95 - yc, yc - h * 0.08)
+    if shape == "bellied":
+        ra = r * 0.88
+    else:
+        ra = r_bot + (r - r_bot) * (yc - hh if r > r_bot else yc + hh) / h
+    t = P.u(0.005, 0.009)
+    out = P.u(0.018, 0.035)
+    style = P.pick(["ring", "ear", "ear", "square"])
+    if style == "ring":
+        out = min(out, 2 * hh - 2 * t)
+        P.torus([ra + out - hh, yc, 0], hh, t, "handle", R=rotation("x", math.pi / 2))
+    elif style == "ear":  # half ellipse of capsules
+        angles = np.linspace(-math.pi / 2, math.pi / 2, 7)
+        pts = [np.array([ra - t + (out + t) * math.cos(th), yc + hh * math.sin(th), 0.0]) for th in angles]
+        for p, q in itertools.pairwise(pts):
+            P.capsule(p, q, t, "handle")
+    else:  # squared: two arms and a grip, the grip maybe slanted
+        xb = ra + out * P.u(0.6, 1.0)
+        P.capsule([ra - t, yc + hh, 0], [ra + out, yc + hh, 0], t, "handle")
+        P.capsule([ra + out, yc + hh, 0], [xb, yc - hh, 0], t, "handle")
+        P.capsule([xb, yc - hh, 0], [ra - t, yc - hh, 0], t, "handle")
+
+
 GENERATORS = {
     "02691156": airplane,
     "02828884": bench,
@@ -666,6 +1030,12 @@ GENERATORS = {
     "04379243": table,
     "04401088": telephone,
     "04530566": watercraft,
+    # held out
+    "02808440": bathtub,
+    "02818832": bed,
+    "02876657": bottle,
+    "03467517": guitar,
+    "03797390": mug,
 }
 
 

@@ -14,12 +14,17 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "render",
         help="render a procedural ShapeNet-style data set (R2N2 layout or Things3D protocol)",
-        description="Render procedural objects of the 13 ShapeNet categories with voxels, cameras and split files. "
-        "Output is deterministic from --seed, whatever --workers and --shard.",
+        description="Render procedural objects of the 13 ShapeNet categories (or of 5 held-out ones: --categories heldout) "
+        "with voxels, cameras and split files. Output is deterministic from --seed, whatever --workers and --shard.",
     )
     p.add_argument("--preset", default="r2n2", help="r2n2 (ShapeNetRendering/ShapeNetVox32 layout) or things3d (default r2n2)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--categories", default="all", help="comma-separated synset ids or names (default: all 13)")
+    p.add_argument(
+        "--categories",
+        default="all",
+        help="comma-separated synset ids, names or keywords: 'all' (the 13 R2N2 categories, the default), "
+        "'heldout' (bathtub, bed, bottle, guitar, mug: categories the models never see, for transfer tests)",
+    )
     p.add_argument("--objects-per-category", type=int, default=10, metavar="N", help="objects per category (default 10)")
     p.add_argument("--views", type=int, default=24, metavar="N", help="views per object (default 24)")
     p.add_argument("--size", type=int, default=None, metavar="PX", help="image size (default 137 for r2n2, 256 for things3d)")
@@ -57,7 +62,7 @@ def parse_int_list(text: str, what: str, lo: int, hi: int) -> tuple[int, ...]:
 
 def build_config(args: argparse.Namespace):
     """Validate the arguments into a :class:`~p2v.synth.presets.RenderConfig`."""
-    from p2v.synth.categories import CATEGORIES, resolve_category
+    from p2v.synth.categories import CATEGORIES, resolve_categories
     from p2v.synth.presets import PRESETS, RenderConfig
 
     if args.preset not in PRESETS:
@@ -65,7 +70,7 @@ def build_config(args: argparse.Namespace):
     if str(args.categories).strip().lower() in ("all", ""):
         synsets = tuple(s for s, _ in CATEGORIES)
     else:
-        synsets = tuple(dict.fromkeys(resolve_category(c) for c in str(args.categories).split(",") if c.strip()))
+        synsets = resolve_categories(args.categories)
         if not synsets:
             raise P2VError("--categories is empty")
     size = args.size if args.size is not None else (137 if args.preset == "r2n2" else 256)

@@ -67,7 +67,7 @@ from p2v.data.binvox import write_binvox
 from p2v.errors import P2VError
 from p2v.grid import GridPlacement
 from p2v.io import atomic_path, write_json, write_text
-from p2v.synth.categories import CATEGORIES, OFFICIAL_NAMES, SYNSET_NAMES, make_object
+from p2v.synth.categories import ALL_CATEGORIES, CATEGORIES, OFFICIAL_NAMES, SYNSET_NAMES, make_object
 from p2v.synth.profiling import phase
 from p2v.synth.raycast import Light, box_downsample, random_light, render_linear, render_with_copy, to_rgba8
 from p2v.synth.shapes import Box, ProceduralObject, rotation, voxelize
@@ -132,9 +132,9 @@ def object_seed(seed: int, synset: str, index: int) -> int:
 
 
 def object_tasks(config: RenderConfig) -> list[ObjectTask]:
-    """The full object list (all shards), categories in the official order."""
+    """The full object list (all shards), categories in the official order (the held-out ones after the 13)."""
     tasks = []
-    order = [s for s, _ in CATEGORIES if s in config.synsets]
+    order = [s for s, _ in ALL_CATEGORIES if s in config.synsets]
     for synset in order:
         for i in range(config.objects_per_category):
             tasks.append(ObjectTask(len(tasks), synset, i, model_id(config.seed, synset, i), object_seed(config.seed, synset, i)))
@@ -311,7 +311,8 @@ def build_room(target: ProceduralObject, rng: np.random.Generator) -> Procedural
     floor_y = float(target.bounds[0, 1])
     parts = list(target.parts)
     textures = list(target.textures)
-    # Clutter: 2–4 other procedural objects on the floor around the target, clear of it.
+    # Clutter: 2–4 other procedural objects on the floor around the target, clear of it
+    # (of the 13 categories only: the held-out ones stay out of every default data set).
     for _ in range(int(rng.integers(2, 5))):
         synset = CATEGORIES[int(rng.integers(len(CATEGORIES)))][0]
         other = make_object(synset, int(rng.integers(2**31)))
