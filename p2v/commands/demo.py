@@ -2,7 +2,8 @@
 
 On the few objects shipped in ``p2v/examples/sample`` (views rendered by ``p2v render``,
 with their cameras and voxels): estimate poses with COLMAP, reconstruct one object without
-poses (1 and 3 views) and with COLMAP poses, then compare the routes on every example object
+poses (1 and 3 views), with poses from the shape prior (3 views, no COLMAP) and with COLMAP
+poses, then compare the routes on every example object
 and print the table. Meshes, previews, the table and the plot land in DIR, with an
 interactive page beside each (report.html, compare.html: one offline file each).
 """
@@ -39,11 +40,32 @@ def run(args: argparse.Namespace) -> int:
     hr = sorted((data / "ShapeNetRenderingHR" / tax / mid / "rendering").glob("*.png"))
     n = max(args.views)
     steps = [
-        ("1/5 COLMAP pose estimation", ["poses", *map(str, hr[:n]), "--out", str(out / "poses")]),
-        ("2/5 uncalibrated, 1 view", ["reconstruct", str(lr[0]), "--out", str(out / "uncalibrated-1view")]),
-        ("3/5 uncalibrated, 3 views", ["reconstruct", *map(str, lr[:3]), "--out", str(out / "uncalibrated-3views")]),
-        ("4/5 calibrated, COLMAP poses", ["reconstruct", *map(str, hr[:n]), "--poses", "colmap", "--out", str(out / "calibrated-colmap")]),
-        ("5/5 compare the routes", ["compare", "--data", str(data), "--views", *map(str, args.views), "--routes", "uncalibrated", "calibrated-gt", "calibrated-colmap", "calibrated-colmap-free", "--out", str(out / "compare")]),
+        ("1/6 COLMAP pose estimation", ["poses", *map(str, hr[:n]), "--out", str(out / "poses")]),
+        ("2/6 uncalibrated, 1 view", ["reconstruct", str(lr[0]), "--out", str(out / "uncalibrated-1view")]),
+        ("3/6 uncalibrated, 3 views", ["reconstruct", *map(str, lr[:3]), "--out", str(out / "uncalibrated-3views")]),
+        (
+            "4/6 calibrated, poses from the shape prior, 3 views",
+            ["reconstruct", *map(str, lr[:3]), "--poses", "shape", "--out", str(out / "calibrated-shape-3views")],
+        ),
+        ("5/6 calibrated, COLMAP poses", ["reconstruct", *map(str, hr[:n]), "--poses", "colmap", "--out", str(out / "calibrated-colmap")]),
+        (
+            "6/6 compare the routes",
+            [
+                "compare",
+                "--data",
+                str(data),
+                "--views",
+                *map(str, args.views),
+                "--routes",
+                "uncalibrated",
+                "calibrated-gt",
+                "calibrated-shape",
+                "calibrated-colmap",
+                "calibrated-colmap-free",
+                "--out",
+                str(out / "compare"),
+            ],
+        ),
     ]
     for title, argv in steps:
         print(f"\n== {title}: p2v {' '.join(argv[:1])} …", flush=True)
@@ -52,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
             raise P2VError(f"demo step '{title}' failed (exit {rc})")
     report = json.loads((out / "calibrated-colmap" / "report.json").read_text())
     print(f"\nDone. Route used with COLMAP poses: {report['route']}. Look at:")
-    for step_dir in ("uncalibrated-1view", "uncalibrated-3views", "calibrated-colmap"):
+    for step_dir in ("uncalibrated-1view", "uncalibrated-3views", "calibrated-shape-3views", "calibrated-colmap"):
         print(f"  {out / step_dir / 'preview.png'}    {out / step_dir / 'report.html'} (interactive)")
     print(f"  {out / 'compare' / 'compare.png'}    {out / 'compare' / 'compare.md'}    {out / 'compare' / 'compare.html'} (interactive)")
     print("The .html pages are single offline files: open them in any browser, or mail them.")
