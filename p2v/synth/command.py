@@ -67,9 +67,9 @@ def build_config(args: argparse.Namespace):
 
     if args.preset not in PRESETS:
         raise P2VError(f"--preset must be one of {', '.join(PRESETS)}, got {args.preset!r}")
-    if str(args.categories).strip().lower() in ("all", ""):
+    if not str(args.categories).strip():
         synsets = tuple(s for s, _ in CATEGORIES)
-    else:
+    else:  # "all" (the 13) and "heldout" are resolve_categories' keywords
         synsets = resolve_categories(args.categories)
         if not synsets:
             raise P2VError("--categories is empty")
