@@ -9,6 +9,10 @@ network's prediction. The floor is the same at every view count: it sees no view
     floor = CategoryMeanBaseline.fit(root, split_file=None, resolution=32)
     floor.predict("03001627")           # (R, R, R) float32 occupancy in {0, 1}
     floor.score(root, "test")           # {"mean_over_samples": ..., "per_category": ...}
+
+The floor is an optional extra of an evaluation: :func:`category_mean_floor` scores it or
+says why it cannot (a test-only data root has no training voxels), so the network's results
+are never lost to it.
 """
 
 from __future__ import annotations
@@ -141,3 +145,26 @@ class CategoryMeanBaseline:
         out["thresholds"] = dict(self.thresholds)
         out["train_objects"] = dict(self.train_counts)
         return out
+
+
+def category_mean_floor(
+    root: str | os.PathLike,
+    subset: str = "test",
+    split_file=None,
+    resolution: int = 32,
+    categories: Iterable[str] | None = None,
+    max_objects_per_category: int | None = None,
+) -> dict:
+    """The floor fitted and scored (:meth:`CategoryMeanBaseline.score`'s dict), or ``{"skipped": reason}``.
+
+    The reason is the one line of the :class:`P2VError` that stopped it, without the data
+    root's path (e.g. a split with no training objects, or none on disk).
+    """
+    try:
+        floor = CategoryMeanBaseline.fit(root, split_file, resolution, categories)
+        return floor.score(root, subset, split_file, categories, max_objects_per_category)
+    except P2VError as e:
+        text = str(e)
+        if e.path and text.startswith(f"{e.path}: "):
+            text = text[len(e.path) + 2 :]
+        return {"skipped": text}

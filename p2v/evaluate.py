@@ -15,7 +15,7 @@ model runs through the inference fast path (``EvalConfig.fast``, see
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -128,6 +128,7 @@ def per_category_table(summary: dict[str, Any], threshold: float = 0.3) -> tuple
     key = f"iou@{threshold:g}"
     counts = summary["view_counts"]
     floor = summary.get("baseline", {}).get("category-mean")
+    floor = None if not floor or "skipped" in floor else floor
     headers = ["category", "n"] + [f"{n} view{'s' if n > 1 else ''}" for n in counts] + (["floor"] if floor else [])
     first = summary["results"][str(counts[0])]["per_category"]
     rows = []

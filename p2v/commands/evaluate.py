@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -79,17 +80,23 @@ def run(args: argparse.Namespace) -> int:
     summary.update(model=str(stem), route=route.name, model_config=meta["model_config"], data=str(args.data), subset=args.subset)
     if dataset.bad_samples is not None:
         summary["bad_samples"] = dataset.bad_samples.summary()
-    floor = None
-    if not args.no_baseline and not args.hires:
-        from p2v.baseline import CategoryMeanBaseline
-
-        categories = args.categories.split(",") if args.categories else None
-        floor = CategoryMeanBaseline.fit(args.data, args.split_file, resolution, categories).score(
-            args.data, args.subset, args.split_file, categories, args.max_objects_per_category
-        )
-        summary["baseline"] = {"category-mean": floor}
     out = Path(args.out)
-    write_json(out / "eval.json", summary)
+    write_json(out / "eval.json", summary)  # the primary result first: nothing below may lose it
+    floor = None
+    if not args.no_baseline:
+        from p2v.baseline import category_mean_floor
+
+        if args.hires:
+            entry = {"skipped": "the floor is scored at the network's resolution, not with --hires"}
+        else:
+            categories = args.categories.split(",") if args.categories else None
+            entry = category_mean_floor(args.data, args.subset, args.split_file, resolution, categories, args.max_objects_per_category)
+        summary["baseline"] = {"category-mean": entry}
+        if "skipped" in entry:
+            print(f"p2v eval: note: category-mean floor skipped ({entry['skipped']})", file=sys.stderr)
+        else:
+            floor = entry
+        write_json(out / "eval.json", summary)
     headers, rows = summary_table(summary)
     if floor is not None:
         rows.append(["category-mean floor (any views)", f"{floor['mean_over_samples']['iou@0.3']:.4f}", f"{floor['mean_over_categories']['iou@0.3']:.4f}", "–"])
@@ -97,13 +104,18 @@ def run(args: argparse.Namespace) -> int:
     cat_headers, cat_rows = per_category_table(summary)
     per_cat = markdown_table(cat_rows, cat_headers)
     write_text(out / "eval.md", f"# Evaluation of {stem.name} ({route.name}) on {args.data} [{args.subset}]\n\n{table}\n\n## IoU@0.3 per category\n\n{per_cat}\n")
+    written = [out / "eval.json", out / "eval.md"]
     ious = {n: summary["results"][str(n)]["mean_over_samples"]["iou@0.3"] for n in summary["view_counts"]}
     series = {f"{stem.name} ({route.name})": ious}
     if floor is not None:
         series["category-mean floor"] = {n: floor["mean_over_samples"]["iou@0.3"] for n in summary["view_counts"]}
-    plot_iou_vs_views(series, out / "iou_vs_views.png", title=f"IoU@0.3 against views — {args.subset} split")
+    try:
+        plot_iou_vs_views(series, out / "iou_vs_views.png", title=f"IoU@0.3 against views — {args.subset} split")
+        written.append(out / "iou_vs_views.png")
+    except Exception as e:  # noqa: BLE001 - an optional extra: a warning, the results stay
+        print(f"p2v eval: warning: iou_vs_views.png not written ({type(e).__name__}: {e})", file=sys.stderr)
     print(table)
     if dataset.bad_samples is not None and dataset.bad_samples.entries:
         print(f"skipped {len(dataset.bad_samples.entries)} bad samples of {dataset.bad_samples.total} (listed in eval.json)")
-    print(f"wrote {out / 'eval.json'}, {out / 'eval.md'}, {out / 'iou_vs_views.png'}")
+    print(f"wrote {', '.join(map(str, written))}")
     return 0
