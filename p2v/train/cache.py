@@ -62,7 +62,7 @@ def build_cache(
 
     from p2v.io import atomic_path, write_json
     from p2v.train.data import SampleSeeded, make_loader, to_device
-    from p2v.train.loop import autocast
+    from p2v.train.precision import autocast
 
     if dtype not in CACHE_DTYPES:
         raise P2VError(f"unknown cache dtype {dtype!r} (choose from {', '.join(CACHE_DTYPES)})")

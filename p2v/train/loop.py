@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -17,15 +16,9 @@ from p2v.models.inference import bf16_supported, to_channels_last
 from p2v.train.config import Stage, TrainConfig
 from p2v.train.data import SampleSeeded, _epoch_seed, make_dataset, make_loader, seed_everything, to_device, views_generator, yaw_augment
 from p2v.train.distributed import Ranks, all_reduce_sum, broadcast_module_state, broadcast_object, init_distributed, sync_batchnorm, unwrap
+from p2v.train.precision import autocast
 from p2v.train.schedule import LRSchedule
 from p2v.train.state import LOG_FIELDS, _load_resume, _write_curve, describe_machine, init_from_checkpoint, read_curve, save_training_state
-
-
-def autocast(device: torch.device, enabled: bool):
-    if not enabled:
-        return contextlib.nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16)
-
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -179,6 +172,10 @@ def _start(cfg: TrainConfig, device, backbone_weights: str | None) -> tuple[_Run
         raise P2VError(f"the batch size must be at least 1, got {cfg.batch_size}")
     route = get_route(cfg.route)
     ranks, device, owns_group = init_distributed(device)
+    if cfg.prior_model and cfg.route == "calibrated" and cfg.model.get("prior_input"):
+        from p2v.routes import PriorRoute, UncalibratedPrior
+
+        route = PriorRoute(route, UncalibratedPrior(cfg.prior_model, device), cfg.prior_dropout)
     if cfg.batch_size % ranks.world:
         raise P2VError(f"the batch size ({cfg.batch_size}, the global batch) must be a multiple of the number of processes ({ranks.world})")
     dtype = model_dtype(cfg)
