@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
+from calib.hull import silhouette_samples
 from lsm_fusion.gru import ConvGRU3d
 from lsm_fusion.unet2d import build_image_encoder
 from lsm_fusion.unet3d import UNet3d, conv3d_bn_relu
@@ -64,6 +65,16 @@ class LSMConfig:
         unet3d_channels: channels per level of the 3D U-Net; ``None`` = ``(32, 64, 128)`` at
             32³ (coarsest 8³), ``(32, 64, 128, 256)`` at 64³ (coarsest 8³ too).
         mctx_hidden: channels of the first four layers of the mctx scoring network (9).
+        silhouette_input: the views' silhouettes as input: a fourth channel of the image
+            encoder, and per view the silhouette sampled at each voxel's projection as one
+            more unprojected channel (after depth and validity).
+        hull_input: the soft visual hull of the silhouettes (:mod:`calib.hull`: the mean
+            and the product over views of the sampled silhouettes) as two more channels of
+            the 3D U-Net's input and, through a 1×1×1 convolution that starts at zero, added
+            to its logits: carving is where the network starts, not what it must learn.
+        prior_input: the uncalibrated route's reconstruction (Pix2Vox++, in the grid's frame)
+            as one more input channel of the 3D U-Net and of that skip; absent (all zeros,
+            "no opinion") when not given, so one model serves with and without it.
     """
 
     encoder: str = "unet"
@@ -76,6 +87,9 @@ class LSMConfig:
     grid_channels: int = 32
     unet3d_channels: tuple[int, ...] | None = None
     mctx_hidden: int = 9
+    silhouette_input: bool = False
+    hull_input: bool = False
+    prior_input: bool = False
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -99,7 +113,16 @@ class LSMConfig:
     @property
     def unprojected_channels(self) -> int:
         """Channels of one view's unprojected grid: features + depth + validity."""
-        return self.feature_channels + int(self.depth_channel) + int(self.validity_channel)
+        return self.feature_channels + int(self.depth_channel) + int(self.validity_channel) + int(self.silhouette_input)
+
+    @property
+    def grid_extras(self) -> int:
+        """Channels added to the fused grid before the 3D U-Net: soft hull, hull, prior."""
+        return 2 * int(self.hull_input) + int(self.prior_input)
+
+    @property
+    def needs_masks(self) -> bool:
+        return self.silhouette_input or self.hull_input
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -138,7 +161,7 @@ class LSMFusionNet(nn.Module):
     def __init__(self, config: LSMConfig | None = None):
         super().__init__()
         self.config = config = config or LSMConfig()
-        self.encoder = build_image_encoder(config.encoder, config.feature_channels)
+        self.encoder = build_image_encoder(config.encoder, config.feature_channels, 3 + int(config.silhouette_input))
         g = config.grid_channels
         # Shared over views: local 3D context for the fusion (module docstring).
         self.view_block = nn.Sequential(conv3d_bn_relu(config.unprojected_channels, g), conv3d_bn_relu(g, g))
@@ -150,7 +173,12 @@ class LSMFusionNet(nn.Module):
             self.fusion = MultiScaleContextFusion(context_channels=g, hidden=config.mctx_hidden)
         else:
             self.fusion = ContextFusion(context_channels=g)
-        self.unet3d = UNet3d(g, config.levels3d)
+        self.unet3d = UNet3d(g + config.grid_extras, config.levels3d)
+        if config.grid_extras:
+            # The hull / prior straight to the logits (module docstring of LSMConfig), from zero.
+            self.grid_skip = nn.Conv3d(config.grid_extras, 1, kernel_size=1)
+            nn.init.zeros_(self.grid_skip.weight)
+            nn.init.zeros_(self.grid_skip.bias)
 
     def fuse(self, grids: Tensor, views: int) -> tuple[Tensor, Tensor | None]:
         """Per-view feature grids ``(B·V, C, R³)`` -> fused ``(B, C, R³)`` and weights or ``None``."""
@@ -168,14 +196,35 @@ class LSMFusionNet(nn.Module):
         image_size: Tensor,
         grid_translate: Tensor,
         grid_scale: Tensor,
+        masks: Tensor | None = None,
+        prior: Tensor | None = None,
     ) -> LSMOutput:
         """Reconstruct ``B`` objects from ``V`` calibrated views each.
 
-        Arguments as :meth:`fused_grid`. Returns :class:`LSMOutput` at
-        ``R = config.resolution``.
+        Arguments as :meth:`fused_grid`, and ``prior``: ``(B, R, R, R)`` occupancy
+        probabilities of the uncalibrated route in the grid's frame (``prior_input``; ``None``:
+        absent). Returns :class:`LSMOutput` at ``R = config.resolution``.
         """
-        fused, weights = self.fused_grid(images, K, R, t, image_size, grid_translate, grid_scale)
-        logits = self.unet3d(fused)
+        cfg = self.config
+        fused, weights, samples = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
+        extras = []
+        if cfg.hull_input:
+            b, v = images.shape[:2]
+            s = samples.reshape(b, v, *samples.shape[1:])
+            extras += [2.0 * s.mean(dim=1) - 1.0, 2.0 * s.prod(dim=1) - 1.0]
+        if cfg.prior_input:
+            if prior is None:
+                extras.append(torch.zeros_like(fused[:, :1]))
+            else:
+                if tuple(prior.shape) != (fused.shape[0],) + tuple(fused.shape[2:]):
+                    raise ValueError(f"prior must be {(fused.shape[0],) + tuple(fused.shape[2:])}, got {tuple(prior.shape)}")
+                p = prior.to(fused.dtype).clamp(0.01, 0.99)
+                extras.append(torch.logit(p).unsqueeze(1) / 4.0)
+        if extras:
+            extra = torch.cat([e if e.ndim == 5 else e.unsqueeze(1) for e in extras], dim=1).to(fused.dtype)
+            logits = self.unet3d(torch.cat([fused, extra], dim=1)) + 10.0 * self.grid_skip(extra)[:, 0]
+        else:
+            logits = self.unet3d(fused)
         return LSMOutput(logits=logits, volume=torch.sigmoid(logits), weights=weights)
 
     def fused_grid(
@@ -187,6 +236,7 @@ class LSMFusionNet(nn.Module):
         image_size: Tensor,
         grid_translate: Tensor,
         grid_scale: Tensor,
+        masks: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """Everything up to the 3D U-Net: the fused feature grid ``(B, grid_channels, R³)``.
 
@@ -196,11 +246,18 @@ class LSMFusionNet(nn.Module):
                 OpenCV axes, corner-origin pixels of the image ``K`` refers to).
             image_size: ``(B, V, 2)`` ``(W, H)`` of the image ``K`` refers to.
             grid_translate: ``(B, 3)``, grid_scale: ``(B,)``: each sample's voxel grid.
+            masks: ``(B, V, 1, S, S)`` silhouettes in [0, 1] of the same images (needed with
+                ``silhouette_input`` or ``hull_input``).
 
         Returns:
             ``(fused, weights)``: ``(B, grid_channels, R, R, R)`` and ``(B, V, 1, R, R, R)``
             or ``None`` (see :class:`LSMOutput`).
         """
+        fused, weights, _ = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
+        return fused, weights
+
+    def _fuse(self, images, K, R, t, image_size, grid_translate, grid_scale, masks):
+        """:meth:`fused_grid` and the per-view silhouette samples ``(B·V, R, R, R)`` (``None`` without masks)."""
         cfg = self.config
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
@@ -210,19 +267,29 @@ class LSMFusionNet(nn.Module):
         for name, x, tail in (("K", K, (3, 3)), ("R", R, (3, 3)), ("t", t, (3,)), ("image_size", image_size, (2,))):
             if tuple(x.shape) != (b, v) + tail:
                 raise ValueError(f"{name} must be {(b, v) + tail}, got {tuple(x.shape)}")
-        features = self.encoder(images.flatten(0, 1))  # (B·V, C, S/2, S/2)
+        if cfg.needs_masks:
+            if masks is None:
+                raise ValueError("this model takes the views' silhouettes (silhouette_input / hull_input): pass masks (B, V, 1, S, S)")
+            if tuple(masks.shape) != (b, v, 1) + tuple(images.shape[-2:]):
+                raise ValueError(f"masks must be {(b, v, 1) + tuple(images.shape[-2:])}, got {tuple(masks.shape)}")
+        x = images.flatten(0, 1)
+        if cfg.silhouette_input:
+            x = torch.cat([x, (2.0 * masks.flatten(0, 1) - 1.0).to(x.dtype)], dim=1)
+        features = self.encoder(x)  # (B·V, C, S/2, S/2)
         centers = grid_centers(grid_translate.to(torch.float32), grid_scale.to(torch.float32), cfg.resolution)
+        Kf, Rf, tf, sizef = K.flatten(0, 1), R.flatten(0, 1), t.flatten(0, 1), image_size.flatten(0, 1)
         grids = unproject_features(
-            features,
-            K.flatten(0, 1),
-            R.flatten(0, 1),
-            t.flatten(0, 1),
-            image_size.flatten(0, 1),
-            centers,
-            depth_channel=cfg.depth_channel,
-            validity_channel=cfg.validity_channel,
+            features, Kf, Rf, tf, sizef, centers, depth_channel=cfg.depth_channel, validity_channel=cfg.validity_channel
         )  # (B·V, C + extras, R, R, R)
-        return self.fuse(self.view_block(grids), v)
+        samples = None
+        if cfg.needs_masks:
+            res = cfg.resolution
+            samples = silhouette_samples(masks.flatten(0, 1).float(), Kf, Rf, tf, sizef, centers.reshape(b, -1, 3))
+            samples = samples.reshape(b * v, res, res, res)
+            if cfg.silhouette_input:
+                grids = torch.cat([grids, samples.unsqueeze(1).to(grids.dtype)], dim=1)
+        fused, weights = self.fuse(self.view_block(grids), v)
+        return fused, weights, samples
 
 
 def build_lsm(**kwargs) -> LSMFusionNet:

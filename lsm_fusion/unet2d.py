@@ -43,12 +43,12 @@ class ImageUNet(nn.Module):
         widths: channels of the four encoder levels at 1/2, 1/4, 1/8, 1/16.
     """
 
-    def __init__(self, out_channels: int = 32, widths: tuple[int, int, int, int] = (32, 64, 128, 256)):
+    def __init__(self, out_channels: int = 32, widths: tuple[int, int, int, int] = (32, 64, 128, 256), in_channels: int = 3):
         super().__init__()
         self.widths = tuple(widths)
         c = self.widths
         self.down = nn.ModuleList()
-        prev = 3
+        prev = in_channels
         for w in c:
             self.down.append(nn.Sequential(conv_bn_relu(prev, w, stride=2), conv_bn_relu(w, w)))
             prev = w
@@ -86,10 +86,18 @@ class ResNetStem(nn.Module):
 
     LAYERS: tuple[str, ...] = ("conv1", "bn1", "relu", "maxpool", "layer1")
 
-    def __init__(self, out_channels: int = 32):
+    def __init__(self, out_channels: int = 32, in_channels: int = 3):
         super().__init__()
         # weights=None: never download; there is no internet at run time (FACTS §5).
         resnet = torchvision.models.resnet18(weights=None)
+        if in_channels != 3:
+            # Extra input channels (the silhouette) after RGB; their weights start at zero, so
+            # RGB weights (ImageNet, an earlier checkpoint) keep their meaning.
+            rgb = resnet.conv1.weight.data
+            resnet.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
+            with torch.no_grad():
+                resnet.conv1.weight.zero_()
+                resnet.conv1.weight[:, :3] = rgb
         self.backbone = nn.Sequential(OrderedDict((k, getattr(resnet, k)) for k in self.LAYERS))
         self.project = nn.Conv2d(64, out_channels, kernel_size=1)
         self.out_channels = out_channels
@@ -103,10 +111,10 @@ class ResNetStem(nn.Module):
         return F.interpolate(x, size=(h // 2, w // 2), mode="bilinear", align_corners=False)
 
 
-def build_image_encoder(name: str, out_channels: int) -> nn.Module:
-    """``"unet"`` → :class:`ImageUNet`, ``"resnet"`` → :class:`ResNetStem`."""
+def build_image_encoder(name: str, out_channels: int, in_channels: int = 3) -> nn.Module:
+    """``"unet"`` → :class:`ImageUNet`, ``"resnet"`` → :class:`ResNetStem`; ``in_channels``: RGB (3) or RGB + silhouette (4)."""
     if name == "unet":
-        return ImageUNet(out_channels)
+        return ImageUNet(out_channels, in_channels=in_channels)
     if name == "resnet":
-        return ResNetStem(out_channels)
+        return ResNetStem(out_channels, in_channels=in_channels)
     raise ValueError(f"unknown encoder {name!r}; expected 'unet' or 'resnet'")

@@ -80,6 +80,14 @@ class CalibratedRoute:
         for key in ("K", "R", "t", "image_size", "grid_translate", "grid_scale"):
             if key not in batch:
                 raise P2VError(f"the calibrated route needs cameras and grid placement; the batch has no {key!r}")
+        config = getattr(model, "module", model).config
+        extra = {}
+        if getattr(config, "needs_masks", False):
+            if "masks" not in batch:
+                raise P2VError("this calibrated model takes the views' silhouettes; the batch has no 'masks'")
+            extra["masks"] = batch["masks"][:, :views]
+        if getattr(config, "prior_input", False) and batch.get("prior") is not None:
+            extra["prior"] = batch["prior"]
         out = model(
             batch["images"][:, :views],
             batch["K"][:, :views],
@@ -88,11 +96,85 @@ class CalibratedRoute:
             batch["image_size"][:, :views],
             batch["grid_translate"],
             batch["grid_scale"],
+            **extra,
         )
         loss = None
         if with_loss:
             loss = F.binary_cross_entropy_with_logits(out.logits.float(), batch["voxels"].float())
         return RouteOutput(out.volume.float(), loss, getattr(out, "weights", None))
+
+
+class UncalibratedPrior:
+    """Pix2Vox++'s reconstruction of a batch's views: the prior grid of a calibrated model with ``prior_input``.
+
+    Pix2Vox++ predicts in the object's canonical frame, which is the grid frame of the data
+    set's cameras (and of shape-prior poses), so its volume can be fed to the calibrated
+    model as it is. The model is frozen and runs in its fast inference form.
+
+    Args:
+        model: an uncalibrated checkpoint (path or stem) or ``None`` for the bundled Pix2Vox++/F.
+        device: where it runs.
+    """
+
+    def __init__(self, model: str | None = None, device: str | torch.device = "cpu"):
+        from p2v.checkpoint import load_checkpoint, resolve_model
+        from p2v.models.inference import inference_model
+
+        self.path = resolve_model(None if model in (None, "bundled") else model, "uncalibrated")
+        net, self.meta = load_checkpoint(self.path)
+        self.device = torch.device(device)
+        self.net = inference_model(net, self.device)
+
+    @torch.no_grad()
+    def __call__(self, images: torch.Tensor) -> torch.Tensor:
+        """``images`` ``(B, V, 3, S, S)`` → ``(B, R, R, R)`` float32 occupancy probabilities from all ``V`` views."""
+        from p2v.models.inference import inference_autocast
+
+        b, v = images.shape[:2]
+        with inference_autocast(self.net, self.device):
+            coarse, context = self.net.encode_decode(images.flatten(0, 1).to(self.device, torch.float32))
+            out = self.net.fuse_and_refine(coarse, context, v)
+        return out.volume.float().reshape(b, *out.volume.shape[-3:])
+
+
+def add_prior(batch: dict[str, Any], prior: UncalibratedPrior, views: int, dropout: float = 0.0, generator: torch.Generator | None = None) -> dict[str, Any]:
+    """``batch`` with ``"prior"``: ``prior`` of its first ``views`` views, replaced by 0.5 ("no opinion",
+    what the model sees without a prior) for a random ``dropout`` fraction of the samples."""
+    p = prior(batch["images"][:, :views]).to(batch["images"].device)
+    if dropout > 0:
+        drop = torch.rand(p.shape[0], generator=generator) < dropout
+        p = torch.where(drop.to(p.device).view(-1, 1, 1, 1), torch.full_like(p, 0.5), p)
+    return {**batch, "prior": p}
+
+
+class PriorRoute:
+    """A calibrated route whose batches get the uncalibrated prior (:func:`add_prior`) before the model sees them.
+
+    Training batches (``with_loss``) drop it for ``dropout`` of the samples; a batch rotated
+    by the random-yaw augmentation (``batch["yaw"]``, see ``p2v.train.data.yaw_augment``)
+    gets its prior rotated alike, since Pix2Vox++ predicts in the unrotated frame.
+    """
+
+    needs_cameras = True
+
+    def __init__(self, route, prior: UncalibratedPrior, dropout: float = 0.0):
+        self.route, self.prior, self.dropout = route, prior, float(dropout)
+        self.name = route.name
+
+    def build(self, model_config: dict[str, Any]) -> nn.Module:
+        return self.route.build(model_config)
+
+    def model_config(self, model: nn.Module) -> dict[str, Any]:
+        return self.route.model_config(model)
+
+    def forward(self, model: nn.Module, batch: dict[str, Any], views: int, with_loss: bool = False) -> RouteOutput:
+        if batch.get("prior") is None:
+            batch = add_prior(batch, self.prior, views, self.dropout if with_loss else 0.0)
+            if "yaw" in batch:
+                from lsm_fusion.augment import rotate_voxels_yaw
+
+                batch["prior"] = rotate_voxels_yaw(batch["prior"], batch["yaw"], quarter_turns=True)
+        return self.route.forward(model, batch, views, with_loss)
 
 
 ROUTES = {"uncalibrated": UncalibratedRoute(), "calibrated": CalibratedRoute()}
@@ -103,3 +185,13 @@ def get_route(name: str):
         return ROUTES[name]
     except KeyError:
         raise P2VError(f"unknown route {name!r} (choose from {', '.join(ROUTES)})") from None
+
+
+def route_for_model(model: nn.Module, name: str, device: str | torch.device = "cpu", prior_model: str | None = None):
+    """The route that evaluates ``model``: :func:`get_route`, wrapped in :class:`PriorRoute` when
+    the model takes the uncalibrated prior (``prior_input``; ``prior_model``: its checkpoint,
+    default the bundled Pix2Vox++/F)."""
+    route = get_route(name)
+    if getattr(getattr(model, "config", None), "prior_input", False):
+        return PriorRoute(route, UncalibratedPrior(prior_model, device))
+    return route

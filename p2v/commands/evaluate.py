@@ -42,14 +42,14 @@ def run(args: argparse.Namespace) -> int:
     from p2v.evaluate import EvalConfig, evaluate, per_category_table, summary_table
     from p2v.io import write_json, write_text
     from p2v.plots import markdown_table, plot_iou_vs_views
-    from p2v.routes import get_route
+    from p2v.routes import route_for_model
 
     if args.model is None and args.route is None:
         raise P2VError("give --model CHECKPOINT or --route to use the bundled weights")
     stem = resolve_model(args.model, args.route or "uncalibrated")
     meta = read_metadata(stem)
     model, meta = load_checkpoint(stem)
-    route = get_route(meta["route"])
+    route = route_for_model(model, meta["route"])
     resolution = meta["model_config"]["resolution"]
     if min(args.views) < 1:
         raise P2VError("--views must be at least 1")

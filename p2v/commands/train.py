@@ -23,6 +23,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--unet3d-channels", type=int, nargs="+", help="calibrated route: channels per level of the 3D U-Net (default 32 64 128)")
     p.add_argument("--feature-channels", type=int, default=32, help="calibrated route: channels of the 2D feature maps (LSM: 32)")
     p.add_argument("--mctx-hidden", type=int, default=9, help="calibrated route: channels of the mctx scoring layers (the paper's 9; 8 runs 1.4x faster on CPUs)")
+    p.add_argument("--silhouette-input", action="store_true", help="calibrated route: the views' silhouettes as input (a 4th image channel and an unprojected channel per view)")
+    p.add_argument("--hull-input", action="store_true", help="calibrated route: the soft visual hull of the silhouettes as 3D U-Net input and logit skip")
+    p.add_argument("--prior-input", action="store_true", help="calibrated route: the uncalibrated reconstruction (Pix2Vox++) as a grid input, dropped at random in training")
+    p.add_argument("--prior-model", default="bundled", help="calibrated route with --prior-input: the uncalibrated checkpoint that makes the prior (default: the bundled Pix2Vox++/F)")
+    p.add_argument("--prior-dropout", type=float, default=0.3, help="calibrated route with --prior-input: fraction of training samples that get no prior (default: %(default)s)")
     p.add_argument("--backbone-weights", help="torchvision ImageNet state dict file for the ResNet (no downloads)")
     p.add_argument("--stage1-epochs", type=int, default=20, help="single-view epochs (calibrated: added to stage 2)")
     p.add_argument("--stage2-epochs", type=int, default=10, help="multi-view epochs")
@@ -79,6 +84,9 @@ def config_from_args(args: argparse.Namespace):
             feature_channels=args.feature_channels,
             unet3d_channels=tuple(args.unet3d_channels) if args.unet3d_channels else None,
             mctx_hidden=args.mctx_hidden,
+            silhouette_input=args.silhouette_input,
+            hull_input=args.hull_input,
+            prior_input=args.prior_input,
         ).to_dict()
     if args.max_views < 1 or args.batch_size < 1:
         raise P2VError("--max-views and --batch-size must be at least 1")
@@ -103,6 +111,8 @@ def config_from_args(args: argparse.Namespace):
         init_from=args.init_from,
         on_bad_sample=args.on_bad_sample,
         max_bad_fraction=args.max_bad_fraction,
+        prior_model=args.prior_model if args.route == "calibrated" and args.prior_input else None,
+        prior_dropout=args.prior_dropout,
     )
 
 

@@ -361,6 +361,31 @@ def preprocess_views(
     return x.reshape(v, 3, size, size).contiguous(), geometry
 
 
+def preprocess_masks(views: np.ndarray, geometry: ViewGeometry) -> torch.Tensor:
+    """The silhouettes of preprocessed views: alpha ``(V, H, W, 4)[..., 3]`` through the same crop, flips and resize.
+
+    ``geometry`` is what :func:`preprocess_views` returned for these views. Returns float32
+    ``(V, 1, S, S)`` in [0, 1] (the calibrated route's silhouette input, and the masks of
+    silhouette carving, :mod:`calib.hull`).
+    """
+    if views.ndim != 4 or views.shape[-1] != 4:
+        raise ValueError(f"views must be (V, H, W, 4) RGBA, got {views.shape}")
+    v = views.shape[0]
+    w_out, h_out = geometry.size
+    out = np.empty((v, 1, h_out, w_out), np.float32)
+    for i in range(v):
+        left, top, width, height = (int(x) for x in geometry.crop[i].tolist())
+        a = crop_views(views[i : i + 1, :, :, 3:], CropBox(left, top, width, height))[0, :, :, 0]
+        if bool(geometry.flipped[i]):
+            a = a[:, ::-1]
+        a = np.ascontiguousarray(a, np.float32) * (1.0 / 255.0)
+        if a.shape != (h_out, w_out):
+            shrink = a.shape[0] > h_out and a.shape[1] > w_out
+            a = cv2.resize(a, (w_out, h_out), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        out[i, 0] = a
+    return torch.from_numpy(out)
+
+
 def preprocess_views_reference(
     views: np.ndarray, cfg: Preprocess, params: AugmentParams, box: CropBox | None = None
 ) -> torch.Tensor:

@@ -33,7 +33,7 @@ import torch
 from torch.utils.data import Dataset
 
 from calib.cameras import Cameras, r2n2_cameras
-from p2v.data.augment import Preprocess, preprocess_views
+from p2v.data.augment import Preprocess, preprocess_masks, preprocess_views
 from p2v.data.binvox import read_binvox
 from p2v.data.images import load_image
 from p2v.errors import P2VError
@@ -430,12 +430,14 @@ class R2N2Dataset(Dataset):
         views = self.load_views(index, view_ids)
         h, w = views.shape[1:3]
         images, geometry = preprocess_views(views, self.preprocess, rng=rng)
+        masks = preprocess_masks(views, geometry)
         cams = geometry.apply(r2n2_cameras(meta[view_ids], w, h))
         occ, placement = read_binvox(self.voxel_path(index))
         if occ.shape[0] != self.resolution:
             raise P2VError(f"voxel grid is {occ.shape[0]}^3, expected {self.resolution}^3", self.voxel_path(index))
         return {
             "images": images,
+            "masks": masks,
             "voxels": torch.from_numpy(occ.astype(np.float32)),
             "taxonomy_id": m.taxonomy_id,
             "model_id": m.model_id,

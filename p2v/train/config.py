@@ -54,6 +54,8 @@ class TrainConfig:
     cache_dtype: str = "float16"
     on_bad_sample: str = "error"  # "skip": drop samples whose files cannot be read, listed in OUT/bad_samples.json
     max_bad_fraction: float = 0.01  # skip: stop once more than this fraction of a split is bad
+    prior_model: str | None = None  # calibrated route with prior_input: the uncalibrated checkpoint of the prior ("bundled": Pix2Vox++/F)
+    prior_dropout: float = 0.3  # calibrated route with prior_input: fraction of training samples without the prior
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -64,7 +64,7 @@ def yaw_augment(batch: dict[str, Any], epoch_seed: int) -> dict[str, Any]:
     seeds = [_sample_seed(epoch_seed, i, stream=1) for i in batch["index"].tolist()]
     yaw = torch.cat([sample_yaw(1, torch.Generator().manual_seed(s)) for s in seeds])
     K, R, t, vox = apply_yaw(batch["K"], batch["R"], batch["t"], batch["voxels"], batch["grid_translate"], batch["grid_scale"], yaw)
-    return {**batch, "K": K, "R": R, "t": t, "voxels": vox}
+    return {**batch, "K": K, "R": R, "t": t, "voxels": vox, "yaw": yaw}
 
 
 def make_dataset(cfg: TrainConfig, split: str, n_views: int, train: bool, augment: bool = True):

@@ -15,7 +15,16 @@ from p2v.errors import P2VError
 from p2v.models.inference import bf16_supported, to_channels_last
 from p2v.train.config import Stage, TrainConfig
 from p2v.train.data import SampleSeeded, _epoch_seed, make_dataset, make_loader, seed_everything, to_device, views_generator, yaw_augment
-from p2v.train.distributed import Ranks, all_reduce_sum, broadcast_module_state, broadcast_object, init_distributed, sync_batchnorm, unwrap
+from p2v.train.distributed import (
+    Ranks,
+    all_reduce_sum,
+    broadcast_module_state,
+    broadcast_object,
+    init_distributed,
+    sync_batchnorm,
+    unwrap,
+    wrap_ddp,
+)
 from p2v.train.precision import autocast
 from p2v.train.schedule import LRSchedule
 from p2v.train.state import LOG_FIELDS, _load_resume, _write_curve, describe_machine, init_from_checkpoint, read_curve, save_training_state
@@ -342,17 +351,10 @@ def _run_stage(run: _Run, si: int, first_epoch: int, opt_state, sched_state, pro
     # A DDP wrapper per stage: it registers the parameters that train in this stage.
     net = run.model
     if run.ranks.distributed:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
         # Only a stage that bypasses the fusion leaves trainable parameters unused (Pix2Vox++'s
         # stage 1); elsewhere the search for them is a wasted graph traversal per step. The
-        # gradients are the buckets' views, so channels-last weights need no copy into them.
-        net = DDP(
-            run.model,
-            device_ids=[run.device.index] if run.device.type == "cuda" else None,
-            find_unused_parameters=_bypassed_parameters(run.model, stage),
-            gradient_as_bucket_view=True,
-        )
+        # gradients are the buckets' views, in the layout the backward makes (no copies).
+        net = wrap_ddp(run.model, run.device, _bypassed_parameters(run.model, stage), torch.bfloat16 if run.use_bf16 else None)
     opt = torch.optim.Adam(params, lr=stage.lr, betas=(0.9, 0.999))
     sched = LRSchedule(opt, stage)
     if opt_state is not None:

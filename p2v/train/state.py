@@ -79,14 +79,32 @@ def init_from_checkpoint(
     state, meta = load_state(resolve_model(stem, route))
     own = model.state_dict()
     usable = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    expanded = {k: _expand_input_channels(v, own[k]) for k, v in state.items() if k in own and k not in usable}
+    expanded = {k: v for k, v in expanded.items() if v is not None}
+    usable.update(expanded)
     model.load_state_dict(usable, strict=False)
     skipped = sorted(set(own) - set(usable))
     if verbose:
         print(
             f"initialised {len(usable)}/{len(own)} tensors from {stem}"
+            + (f" ({len(expanded)} with new input channels at zero, e.g. {sorted(expanded)[:2]})" if expanded else "")
             + (f"; kept fresh: {len(skipped)} (e.g. {skipped[:2]})" if skipped else "")
         )
     return skipped, meta
+
+
+def _expand_input_channels(old: torch.Tensor, like: torch.Tensor) -> torch.Tensor | None:
+    """A convolution weight ``(out, in, k…)`` grown to ``like``'s larger ``in`` with the new input channels at zero.
+
+    New inputs (a silhouette, a hull grid) are appended after the old ones, so the grown
+    layer computes exactly what the old one did until training moves the new weights.
+    ``None`` when the shapes differ otherwise.
+    """
+    if old.ndim < 3 or old.ndim != like.ndim or old.shape[0] != like.shape[0] or old.shape[2:] != like.shape[2:] or old.shape[1] >= like.shape[1]:
+        return None
+    grown = torch.zeros(like.shape, dtype=old.dtype)
+    grown[:, : old.shape[1]] = old
+    return grown
 
 
 def _load_resume(cfg: TrainConfig, out: Path, model: nn.Module) -> dict[str, Any]:

@@ -1,0 +1,127 @@
+"""Silhouette carving: the visual hull of a set of calibrated silhouettes on a voxel grid.
+
+The visual hull (Laurentini 1994) is the largest shape whose projections stay inside every
+silhouette: a voxel belongs to it when its centre projects inside the silhouette of every
+view. It is the classical anchor of calibrated reconstruction (no learning, the same masks
+and cameras as the learned route) and an upper bound of the true shape wherever the masks
+are right: concavities that no silhouette reveals stay filled.
+
+Every function here is pure geometry on tensors (no networks): masks are sampled bilinearly
+at the projections of the voxel centres (:func:`silhouette_samples`, the same sampling as
+LSM's unprojection), and the per-view samples are combined into
+
+* ``fraction``: the mean over views of the sampled silhouette value (1 inside every
+  silhouette, ``k/V`` inside ``k`` of them): a soft hull, what a network can start from;
+* ``hull``: the product over views (1 only where every view sees object), thresholded at
+  ``threshold`` for the carved occupancy.
+
+A voxel that projects outside an image, or lies behind its camera, counts as outside that
+silhouette: the views are assumed to show the whole object (object-centred captures).
+
+Shapes follow the calibrated route: views folded into the batch, ``(B·V, …)``, view-major
+inside a sample (index ``b * V + v``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from calib.cameras import Cameras, project_points
+
+_OUTSIDE = 3.0  # grid_sample coordinate of voxels behind the camera: every tap in the zero padding
+
+
+def silhouette_samples(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, points: Tensor) -> Tensor:
+    """The silhouette value at the projection of each point, per view.
+
+    Args:
+        masks: ``(N, 1, h, w)`` silhouettes in [0, 1] covering the whole image that ``K``
+            refers to (any ``h, w``: a half-resolution mask is sampled at the same place).
+        K, R: ``(N, 3, 3)``; t: ``(N, 3)``: world→camera, corner-origin pixels.
+        image_size: ``(N, 2)`` ``(W, H)`` of the image ``K`` refers to.
+        points: ``(N, P, 3)`` world points (or ``(B, P, 3)`` shared by the ``N / B`` views of
+            each sample).
+
+    Returns:
+        ``(N, P)`` values in [0, 1]; 0 behind the camera and outside the image.
+    """
+    if masks.ndim != 4 or masks.shape[1] != 1:
+        raise ValueError(f"masks must be (N, 1, h, w), got {tuple(masks.shape)}")
+    n = masks.shape[0]
+    if points.ndim != 3 or points.shape[-1] != 3 or n % points.shape[0]:
+        raise ValueError(f"points must be (N or B, P, 3) with B dividing N = {n}, got {tuple(points.shape)}")
+    if points.shape[0] != n:
+        points = points.repeat_interleave(n // points.shape[0], dim=0)
+    dtype = torch.promote_types(torch.promote_types(K.dtype, points.dtype), torch.float32)
+    K, R, t, image_size, points = (x.to(dtype) for x in (K, R, t, image_size, points))
+    uv, z = project_points(points, K, R, t)
+    coords = 2.0 * uv / image_size[:, None, :] - 1.0
+    coords = torch.where((z > 0).unsqueeze(-1), coords, torch.full_like(coords, _OUTSIDE))
+    sampled = F.grid_sample(masks.to(dtype), coords.unsqueeze(1), mode="bilinear", padding_mode="zeros", align_corners=False)
+    return sampled[:, 0, 0]
+
+
+@dataclass
+class HullGrids:
+    """What :func:`carve` returns, per sample: ``fraction`` and ``hull`` ``(B, R, R, R)`` in [0, 1] (module docstring)."""
+
+    fraction: Tensor
+    hull: Tensor
+
+    def occupancy(self, threshold: float = 0.5) -> Tensor:
+        """The carved occupancy: ``hull >= threshold`` as a bool grid."""
+        return self.hull >= threshold
+
+
+def carve(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, centers: Tensor) -> HullGrids:
+    """Carve the grids of ``B`` samples from their ``V`` silhouettes each.
+
+    Args:
+        masks: ``(B, V, 1, h, w)`` silhouettes in [0, 1].
+        K, R: ``(B, V, 3, 3)``; t: ``(B, V, 3)``; image_size: ``(B, V, 2)``.
+        centers: ``(B, R, R, R, 3)`` world voxel centres (``lsm_fusion.unproject.grid_centers``,
+            ``GridPlacement.centers``), indexed ``[x, y, z]``.
+
+    Returns:
+        :class:`HullGrids` of ``(B, R, R, R)`` tensors.
+    """
+    if masks.ndim != 5:
+        raise ValueError(f"masks must be (B, V, 1, h, w), got {tuple(masks.shape)}")
+    b, v = masks.shape[:2]
+    if centers.ndim != 5 or centers.shape[0] != b or centers.shape[-1] != 3:
+        raise ValueError(f"centers must be ({b}, R, R, R, 3), got {tuple(centers.shape)}")
+    res = centers.shape[1]
+    s = silhouette_samples(
+        masks.flatten(0, 1), K.flatten(0, 1), R.flatten(0, 1), t.flatten(0, 1), image_size.flatten(0, 1), centers.reshape(b, -1, 3)
+    ).reshape(b, v, res, res, res)
+    return HullGrids(fraction=s.mean(dim=1), hull=s.prod(dim=1))
+
+
+def visual_hull(masks: Tensor, cameras: Cameras, centers: Tensor, threshold: float = 0.5) -> Tensor:
+    """The visual hull of one object: bool ``(R, R, R)`` voxels inside every silhouette.
+
+    Args:
+        masks: ``(V, H, W)`` silhouettes (bool or [0, 1]) of the images the cameras refer to.
+        cameras: ``V`` cameras (:class:`calib.Cameras`, batch shape ``(V,)``).
+        centers: ``(R, R, R, 3)`` world voxel centres (``GridPlacement.centers()``).
+        threshold: a voxel is kept where the product of its sampled silhouette values is at
+            least this (0.5: inside every silhouette, to the pixel).
+    """
+    masks = torch.as_tensor(masks)
+    if masks.ndim != 3:
+        raise ValueError(f"masks must be (V, H, W), got {tuple(masks.shape)}")
+    if tuple(cameras.batch_shape) != (masks.shape[0],):
+        raise ValueError(f"{masks.shape[0]} masks need {masks.shape[0]} cameras, got batch {tuple(cameras.batch_shape)}")
+    grids = carve(
+        masks.to(torch.float32)[None, :, None],
+        cameras.K[None],
+        cameras.R[None],
+        cameras.t[None],
+        cameras.size[None],
+        torch.as_tensor(centers)[None],
+    )
+    return grids.occupancy(threshold)[0]

@@ -1,0 +1,178 @@
+"""The calibrated route's silhouette, hull and prior inputs (lsm_fusion.LSMConfig: silhouette_input, hull_input, prior_input)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from calib.cameras import r2n2_cameras
+from lsm_fusion import LSMConfig, LSMFusionNet
+from lsm_fusion.unproject import grid_centers
+from p2v.data.augment import AugmentParams, CropBox, Preprocess, preprocess_masks, preprocess_views
+from p2v.routes import CalibratedRoute, PriorRoute
+from p2v.train.state import _expand_input_channels
+
+SMALL = dict(encoder="resnet", feature_channels=8, fusion="mctx", grid_channels=8, unet3d_channels=(8, 16), mctx_hidden=4, image_size=64)
+
+
+def _cameras(views: int, size: int = 64):
+    meta = np.array([[360.0 * i / views + 20, 27.0, 0.0, 0.8, 25.0] for i in range(views)])
+    return r2n2_cameras(meta, size, size)
+
+
+def _batch(b: int = 2, v: int = 3, size: int = 64, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    cams = _cameras(v, size)
+    return {
+        "images": torch.randn(b, v, 3, size, size, generator=g),
+        "masks": (torch.rand(b, v, 1, size, size, generator=g) > 0.5).float(),
+        "K": cams.K[None].expand(b, v, 3, 3).float(),
+        "R": cams.R[None].expand(b, v, 3, 3).float(),
+        "t": cams.t[None].expand(b, v, 3).float(),
+        "image_size": cams.size[None].expand(b, v, 2).float(),
+        "grid_translate": torch.full((b, 3), -0.5),
+        "grid_scale": torch.ones(b),
+        "voxels": (torch.rand(b, 32, 32, 32, generator=g) > 0.7).float(),
+    }
+
+
+def test_preprocess_masks_follow_crop_flip_and_resize():
+    rng = np.random.default_rng(0)
+    views = np.zeros((2, 137, 137, 4), np.uint8)
+    views[:, 30:90, 20:60, :3] = rng.integers(0, 255, (2, 60, 40, 3))
+    views[:, 30:90, 20:60, 3] = 255  # an opaque block left of centre
+    cfg = Preprocess(train=False)
+    params = AugmentParams(np.full(3, 240 / 255.0), flips=np.array([False, True]))
+    _, geometry = preprocess_views(views, cfg, params=params)
+    masks = preprocess_masks(views, geometry)
+    assert masks.shape == (2, 1, 224, 224) and masks.dtype == torch.float32
+    assert 0.0 <= float(masks.min()) and float(masks.max()) <= 1.0
+    # The crop is the centre 128 of 137 (offset 4), the resize 224/128: the block spans
+    # x in [16, 56) of the crop -> [28, 98) of the output; the flipped view mirrors it.
+    box = CropBox.centre(137, 137, 128, 128)
+    x0, x1 = (20 - box.left) * 224 / 128, (60 - box.left) * 224 / 128
+    cols = masks[0, 0].amax(dim=0) > 0.5
+    assert abs(int(cols.nonzero().min()) - x0) <= 1 and abs(int(cols.nonzero().max()) + 1 - x1) <= 1
+    torch.testing.assert_close(masks[1, 0], masks[0, 0].flip(-1), atol=1e-4, rtol=0)
+
+
+def test_new_inputs_start_as_the_old_model():
+    """Grown input channels at zero + a zero skip: the extended model computes what the old one did."""
+    torch.manual_seed(0)
+    old = LSMFusionNet(LSMConfig(**SMALL)).eval()
+    new = LSMFusionNet(LSMConfig(**SMALL, silhouette_input=True, hull_input=True, prior_input=True)).eval()
+    own = new.state_dict()
+    state = {}
+    for k, v in old.state_dict().items():
+        state[k] = v if own[k].shape == v.shape else _expand_input_channels(v, own[k])
+        assert state[k] is not None, k
+    missing, unexpected = new.load_state_dict(state, strict=False)
+    assert not unexpected and all(k.startswith("grid_skip") for k in missing)
+    b = _batch()
+    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    with torch.no_grad():
+        ref = old(*args).logits
+        out = new(*args, masks=b["masks"], prior=torch.rand(2, 32, 32, 32)).logits
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_expand_input_channels_refuses_other_shape_changes():
+    assert _expand_input_channels(torch.ones(4, 3, 3, 3), torch.zeros(4, 2, 3, 3)) is None
+    assert _expand_input_channels(torch.ones(4, 3, 3, 3), torch.zeros(5, 4, 3, 3)) is None
+    assert _expand_input_channels(torch.ones(4), torch.zeros(5)) is None
+    grown = _expand_input_channels(torch.ones(4, 3, 3, 3), torch.zeros(4, 5, 3, 3))
+    assert grown.shape == (4, 5, 3, 3) and float(grown[:, :3].min()) == 1 and float(grown[:, 3:].abs().max()) == 0
+
+
+def test_hull_channels_reach_the_logits_and_learn():
+    torch.manual_seed(0)
+    model = LSMFusionNet(LSMConfig(**SMALL, silhouette_input=True, hull_input=True))
+    b = _batch()
+    out = CalibratedRoute().forward(model, b, views=3, with_loss=True)
+    out.loss.backward()
+    # The skip starts at zero but gets a gradient, and every new input channel does too.
+    assert float(model.grid_skip.weight.detach().abs().max()) == 0.0 and float(model.grid_skip.weight.grad.abs().max()) > 0
+    conv1 = model.encoder.backbone.conv1.weight
+    assert conv1.shape[1] == 4 and float(conv1.grad[:, 3].abs().max()) > 0
+    assert model.view_block[0][0].weight.shape[1] == model.config.unprojected_channels == 8 + 3
+
+
+def test_silhouette_model_needs_masks():
+    from p2v.errors import P2VError
+
+    model = LSMFusionNet(LSMConfig(**SMALL, hull_input=True))
+    b = _batch()
+    b.pop("masks")
+    with pytest.raises(P2VError, match="silhouettes"):
+        CalibratedRoute().forward(model, b, views=2)
+
+
+def test_prior_is_optional_and_absent_means_one_half():
+    torch.manual_seed(0)
+    model = LSMFusionNet(LSMConfig(**SMALL, prior_input=True)).eval()
+    torch.nn.init.normal_(model.grid_skip.weight)
+    b = _batch()
+    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    with torch.no_grad():
+        none = model(*args).logits
+        half = model(*args, prior=torch.full((2, 32, 32, 32), 0.5)).logits
+        some = model(*args, prior=torch.rand(2, 32, 32, 32)).logits
+    torch.testing.assert_close(none, half)
+    assert float((some - none).abs().max()) > 1e-3
+
+
+class _FixedPrior:
+    """A stand-in for UncalibratedPrior: a fixed, asymmetric volume (a block in the +x, +z corner)."""
+
+    def __call__(self, images):
+        p = torch.zeros(images.shape[0], 32, 32, 32)
+        p[:, 20:, 10:20, 24:] = 1.0
+        return p
+
+
+def test_prior_route_drops_and_rotates_the_prior():
+    seen = {}
+
+    class Spy(CalibratedRoute):
+        def forward(self, model, batch, views, with_loss=False):
+            seen["prior"] = batch["prior"]
+            return super().forward(model, batch, views, with_loss)
+
+    model = LSMFusionNet(LSMConfig(**SMALL, prior_input=True))
+    b = _batch(b=4)
+    route = PriorRoute(Spy(), _FixedPrior(), dropout=1.0)
+    route.forward(model, b, 2, with_loss=True)
+    assert torch.equal(seen["prior"], torch.full((4, 32, 32, 32), 0.5))  # all dropped in training
+    route.forward(model, b, 2, with_loss=False)
+    assert torch.equal(seen["prior"], _FixedPrior()(b["images"]))  # never dropped in evaluation
+    # After the random-yaw augmentation the prior turns with the voxels.
+    from lsm_fusion.augment import rotate_voxels_yaw
+
+    yaw = torch.tensor([0.0, math.pi / 2, math.pi, 3 * math.pi / 2], dtype=torch.float64)
+    route.forward(model, {**b, "yaw": yaw}, 2, with_loss=False)
+    expected = rotate_voxels_yaw(_FixedPrior()(b["images"]), yaw, quarter_turns=True)
+    assert torch.equal(seen["prior"], expected) and not torch.equal(seen["prior"][1], seen["prior"][0])
+
+
+def test_soft_hull_of_true_silhouettes_contains_the_object():
+    """The hull channels: every occupied voxel projects inside every view's silhouette (fraction = product = 1)."""
+    from calib.hull import carve
+    from p2v.synth.categories import make_object
+    from p2v.synth.raycast import render_view
+
+    obj = make_object("chair", 3)
+    cams = _cameras(3, 96)
+    masks = []
+    for i in range(3):
+        rgba = render_view(obj, cams.K[i].numpy(), cams.R[i].numpy(), cams.t[i].numpy(), 96, 96, supersample=1)
+        masks.append(torch.from_numpy(rgba[..., 3].astype(np.float32) / 255.0))
+    centers = grid_centers(torch.full((1, 3), -0.5), torch.ones(1), 32)
+    occ = torch.from_numpy(obj.sdf(centers.reshape(-1, 3).numpy()) <= 0).reshape(32, 32, 32)
+    grids = carve(torch.stack(masks)[None, :, None], cams.K[None].float(), cams.R[None].float(), cams.t[None].float(), cams.size[None].float(), centers)
+    assert occ.sum() > 50
+    inside = grids.fraction[0][occ]
+    assert float((inside > 0.5).float().mean()) > 0.97
+    assert float(grids.hull[0][~occ].mean()) < float(grids.hull[0][occ].mean())
