@@ -158,6 +158,10 @@ class LSMOutput:
 class LSMFusionNet(nn.Module):
     """LSM with a selectable fusion; see the module docstring for the pipeline."""
 
+    # What a stage with ``freeze_encoder_decoder`` freezes: the per-view part, up to the
+    # fused grid (a fine-tuning of the 3D U-Net and the hull/prior inputs on top of it).
+    frozen_parts: tuple[str, ...] = ("encoder", "view_block", "fusion")
+
     def __init__(self, config: LSMConfig | None = None):
         super().__init__()
         self.config = config = config or LSMConfig()

@@ -176,3 +176,19 @@ def test_soft_hull_of_true_silhouettes_contains_the_object():
     inside = grids.fraction[0][occ]
     assert float((inside > 0.5).float().mean()) > 0.97
     assert float(grids.hull[0][~occ].mean()) < float(grids.hull[0][occ].mean())
+
+
+def test_freeze_per_view_trains_only_the_3d_part():
+    from p2v.train.config import default_stages
+    from p2v.train.loop import set_stage_mode
+
+    (stage,) = default_stages("calibrated", 0, 2, 4, freeze=True, freeze_per_view=True)
+    assert stage.freeze_encoder_decoder
+    model = LSMFusionNet(LSMConfig(**SMALL, hull_input=True))
+    trainable = {id(p) for p in set_stage_mode(model, stage)}
+    for name in ("encoder", "view_block", "fusion"):
+        part = getattr(model, name)
+        assert not part.training and all(id(p) not in trainable for p in part.parameters())
+    assert all(id(p) in trainable for p in model.unet3d.parameters()) and id(model.grid_skip.weight) in trainable
+    (free,) = default_stages("calibrated", 0, 2, 4, freeze=True)
+    assert not free.freeze_encoder_decoder  # the calibrated route trains end to end unless asked

@@ -28,6 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--prior-input", action="store_true", help="calibrated route: the uncalibrated reconstruction (Pix2Vox++) as a grid input, dropped at random in training")
     p.add_argument("--prior-model", default="bundled", help="calibrated route with --prior-input: the uncalibrated checkpoint that makes the prior (default: the bundled Pix2Vox++/F)")
     p.add_argument("--prior-dropout", type=float, default=0.3, help="calibrated route with --prior-input: fraction of training samples that get no prior (default: %(default)s)")
+    p.add_argument("--freeze-per-view", action="store_true", help="calibrated route: train only the 3D part (3D U-Net, hull/prior inputs); image encoder, view block and fusion frozen")
     p.add_argument("--backbone-weights", help="torchvision ImageNet state dict file for the ResNet (no downloads)")
     p.add_argument("--stage1-epochs", type=int, default=20, help="single-view epochs (calibrated: added to stage 2)")
     p.add_argument("--stage2-epochs", type=int, default=10, help="multi-view epochs")
@@ -98,7 +99,9 @@ def config_from_args(args: argparse.Namespace):
         split_file=args.split_file,
         categories=args.categories.split(",") if args.categories else None,
         resolution=args.resolution,
-        stages=default_stages(args.route, args.stage1_epochs, args.stage2_epochs, args.max_views, args.freeze, args.lr, args.schedule, args.patience),
+        stages=default_stages(
+            args.route, args.stage1_epochs, args.stage2_epochs, args.max_views, args.freeze, args.lr, args.schedule, args.patience, args.freeze_per_view
+        ),
         batch_size=args.batch_size,
         workers=args.workers,
         seed=args.seed,

@@ -77,8 +77,12 @@ def default_stages(
     lr: float = 1e-3,
     schedule: str = "milestone",
     patience: int = 4,
+    freeze_per_view: bool = False,
 ) -> list[Stage]:
     """The paper's schedule (250 + 100 epochs, lr halved at 150) scaled to the given lengths.
+
+    ``freeze_per_view`` (calibrated route): train the 3D part only, the per-view part
+    (image encoder, view block, fusion: ``LSMFusionNet.frozen_parts``) frozen.
 
     ``schedule="plateau"`` replaces the fixed milestone by halving at a plateau of the
     validation IoU (``patience`` epochs without a better one); the epochs are then a cap.
@@ -90,7 +94,7 @@ def default_stages(
         return Stage(name, epochs, views, fusion, frozen, lr, milestone=int(0.6 * epochs) or None, schedule=schedule, patience=patience)
 
     if route == "calibrated":
-        return [stage("multi-view", stage1_epochs + stage2_epochs, max_views, True, False)]
+        return [stage("multi-view", stage1_epochs + stage2_epochs, max_views, True, freeze_per_view)]
     stages = []
     if stage1_epochs:
         stages.append(stage("single-view", stage1_epochs, 1, False, False))

@@ -54,7 +54,7 @@ def set_stage_mode(model: nn.Module, stage: Stage) -> list[nn.Parameter]:
         m.fusion_enabled = stage.fusion
     frozen: list[nn.Module] = []
     if stage.freeze_encoder_decoder:
-        frozen = [getattr(m, name) for name in ("encoder", "decoder") if hasattr(m, name)]
+        frozen = [getattr(m, name) for name in getattr(m, "frozen_parts", ("encoder", "decoder")) if hasattr(m, name)]
     frozen_ids = {id(p) for mod in frozen for p in mod.parameters()}
     for p in m.parameters():
         p.requires_grad_(id(p) not in frozen_ids)
