@@ -4,7 +4,11 @@
 models are trained on). :data:`HELDOUT_CATEGORIES` are 5 other ShapeNetCore categories
 (bathtub, bed, bottle, guitar, mug) that no default data set contains: render them
 (``p2v render --categories heldout``) to measure how a trained model transfers to
-categories it never saw.
+categories it never saw. :data:`FAMILIES` (:mod:`p2v.synth.families`) are shape families
+that teach geometry rather than categories (``--categories geometry``) and one
+out-of-distribution family kept out of training (``--categories ood``); they render like
+categories but stay out of :data:`ALL_CATEGORIES` and :data:`SYNSET_NAMES` (the ShapeNet
+categories): :data:`KNOWN_CATEGORIES` and :data:`TAXONOMY_NAMES` hold everything.
 
 Each generator draws a random member of its class from primitives (:mod:`p2v.synth.shapes`)
 in rough metric units (+Y up, floor at y = 0 for furniture, forward along +Z) and
@@ -22,6 +26,7 @@ import math
 import numpy as np
 
 from p2v.errors import P2VError
+from p2v.synth.families import FAMILIES, FAMILY_GENERATORS, GEOMETRY_FAMILIES, OOD_FAMILIES, family_texture
 from p2v.synth.shapes import Box, Capsule, Ellipsoid, Frustum, Primitive, ProceduralObject, Torus, frame_from_y, rotation
 from p2v.synth.textures import random_texture
 
@@ -64,22 +69,31 @@ _ALIASES = {
     "bath": "02808440",
     "tub": "02808440",
 }
-# Keywords of :func:`resolve_categories`: the default 13 and the held-out 5.
-CATEGORY_SETS = {"all": CATEGORIES, "heldout": HELDOUT_CATEGORIES, "held-out": HELDOUT_CATEGORIES}
-SYNSET_NAMES = dict(ALL_CATEGORIES)
+# Keywords of :func:`resolve_categories`: the default 13, the held-out 5, the geometry
+# families (training) and the out-of-distribution family (evaluation only).
+CATEGORY_SETS = {
+    "all": CATEGORIES,
+    "heldout": HELDOUT_CATEGORIES,
+    "held-out": HELDOUT_CATEGORIES,
+    "geometry": GEOMETRY_FAMILIES,
+    "ood": OOD_FAMILIES,
+}
+SYNSET_NAMES = dict(ALL_CATEGORIES)  # the ShapeNet categories only
+KNOWN_CATEGORIES: list[tuple[str, str]] = ALL_CATEGORIES + FAMILIES  # every renderable class, in data-set order
+TAXONOMY_NAMES = dict(KNOWN_CATEGORIES)
 
 
 def resolve_category(category: str) -> str:
-    """Synset id of a category given by synset id, name or alias (case-insensitive), held-out ones included."""
+    """Synset id of a category given by synset id, name or alias (case-insensitive), held-out ones and families included."""
     key = str(category).strip().lower()
-    if key in SYNSET_NAMES:
+    if key in TAXONOMY_NAMES:
         return key
-    for sid, name in ALL_CATEGORIES:
+    for sid, name in KNOWN_CATEGORIES:
         if key == name:
             return sid
     if key in _ALIASES:
         return _ALIASES[key]
-    known = ", ".join(f"{s} ({n})" for s, n in ALL_CATEGORIES)
+    known = ", ".join(f"{s} ({n})" for s, n in KNOWN_CATEGORIES)
     raise P2VError(f"unknown category {category!r}; known: {known}")
 
 
@@ -87,8 +101,9 @@ def resolve_categories(text: str) -> tuple[str, ...]:
     """Synset ids of a comma-separated list of categories and keywords, duplicates dropped.
 
     ``all`` stands for the 13 R2N2 categories, ``heldout`` (or ``held-out``) for
-    :data:`HELDOUT_CATEGORIES`; the rest go through :func:`resolve_category`. The ids come
-    in the order given (data sets order them by :data:`ALL_CATEGORIES`).
+    :data:`HELDOUT_CATEGORIES`, ``geometry`` for the training shape families, ``ood`` for
+    the out-of-distribution family; the rest go through :func:`resolve_category`. The ids
+    come in the order given (data sets order them by :data:`KNOWN_CATEGORIES`).
     """
     out: list[str] = []
     for token in str(text).split(","):
@@ -1048,9 +1063,19 @@ def make_object(category: str, seed: int) -> ProceduralObject:
     """A random member of ``category`` (synset id or name), fully determined by ``seed``.
 
     Returns a :class:`ProceduralObject` normalised like ShapeNet v1: +Y up, centred,
-    bounding-box diagonal 1.
+    bounding-box diagonal 1. Shape families (:data:`FAMILIES`) draw their textures with
+    :func:`p2v.synth.families.family_texture`.
     """
     synset = resolve_category(category)
+    if synset in FAMILY_GENERATORS:
+        P = Parts(_rng("geometry", synset, int(seed)))
+        FAMILY_GENERATORS[synset](P)
+        trng = _rng("texture", synset, int(seed))
+        textures: dict[str, object] = {}
+        for _, g in P.items:
+            if g not in textures:
+                textures[g] = family_texture(synset, trng)
+        return ProceduralObject(synset, int(seed), [p for p, _ in P.items], [textures[g] for _, g in P.items])
     P = Parts(_rng("geometry", synset, int(seed)))
     GENERATORS[synset](P)
     trng = _rng("texture", synset, int(seed))

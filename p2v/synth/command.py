@@ -14,8 +14,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "render",
         help="render a procedural ShapeNet-style data set (R2N2 layout or Things3D protocol)",
-        description="Render procedural objects of the 13 ShapeNet categories (or of 5 held-out ones: --categories heldout) "
-        "with voxels, cameras and split files. Output is deterministic from --seed, whatever --workers and --shard.",
+        description="Render procedural objects of the 13 ShapeNet categories (or of 5 held-out ones: --categories heldout, "
+        "or of shape families that teach geometry: --categories geometry, ood) with voxels, cameras and split files. Output is deterministic from --seed, whatever --workers and --shard.",
     )
     p.add_argument("--preset", default="r2n2", help="r2n2 (ShapeNetRendering/ShapeNetVox32 layout) or things3d (default r2n2)")
     p.add_argument("--out", required=True, help="output folder")
@@ -23,7 +23,9 @@ def register(subparsers) -> None:
         "--categories",
         default="all",
         help="comma-separated synset ids, names or keywords: 'all' (the 13 R2N2 categories, the default), "
-        "'heldout' (bathtub, bed, bottle, guitar, mug: categories the models never see, for transfer tests)",
+        "'heldout' (bathtub, bed, bottle, guitar, mug: categories the models never see, for transfer tests), "
+        "'geometry' (5 training shape families: geo-compose, geo-thin, geo-concave, geo-holes, geo-blobs), "
+        "'ood' (ood-knots: a shape and texture family kept out of training); combine them, e.g. all,geometry",
     )
     p.add_argument("--objects-per-category", type=int, default=10, metavar="N", help="objects per category (default 10)")
     p.add_argument("--views", type=int, default=24, metavar="N", help="views per object (default 24)")
@@ -69,7 +71,7 @@ def build_config(args: argparse.Namespace):
         raise P2VError(f"--preset must be one of {', '.join(PRESETS)}, got {args.preset!r}")
     if not str(args.categories).strip():
         synsets = tuple(s for s, _ in CATEGORIES)
-    else:  # "all" (the 13) and "heldout" are resolve_categories' keywords
+    else:  # "all" (the 13), "heldout", "geometry" and "ood" are resolve_categories' keywords
         synsets = resolve_categories(args.categories)
         if not synsets:
             raise P2VError("--categories is empty")

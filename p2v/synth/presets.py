@@ -67,7 +67,7 @@ from p2v.data.binvox import write_binvox
 from p2v.errors import P2VError
 from p2v.grid import GridPlacement
 from p2v.io import atomic_path, write_json, write_text
-from p2v.synth.categories import ALL_CATEGORIES, CATEGORIES, OFFICIAL_NAMES, SYNSET_NAMES, make_object
+from p2v.synth.categories import CATEGORIES, KNOWN_CATEGORIES, OFFICIAL_NAMES, TAXONOMY_NAMES, make_object
 from p2v.synth.profiling import phase
 from p2v.synth.raycast import Light, box_downsample, random_light, render_linear, render_with_copy, to_rgba8
 from p2v.synth.shapes import Box, ProceduralObject, rotation, voxelize
@@ -132,9 +132,9 @@ def object_seed(seed: int, synset: str, index: int) -> int:
 
 
 def object_tasks(config: RenderConfig) -> list[ObjectTask]:
-    """The full object list (all shards), categories in the official order (the held-out ones after the 13)."""
+    """The full object list (all shards), categories in the official order (the held-out ones after the 13, the shape families last)."""
     tasks = []
-    order = [s for s, _ in ALL_CATEGORIES if s in config.synsets]
+    order = [s for s, _ in KNOWN_CATEGORIES if s in config.synsets]
     for synset in order:
         for i in range(config.objects_per_category):
             tasks.append(ObjectTask(len(tasks), synset, i, model_id(config.seed, synset, i), object_seed(config.seed, synset, i)))
@@ -166,7 +166,7 @@ def split_json(config: RenderConfig, tasks: list[ObjectTask]) -> list[dict]:
         out.append(
             {
                 "taxonomy_id": synset,
-                "taxonomy_name": OFFICIAL_NAMES.get(synset, SYNSET_NAMES[synset]),
+                "taxonomy_name": OFFICIAL_NAMES.get(synset, TAXONOMY_NAMES[synset]),
                 "train": sorted(chosen[:n_train]),
                 "val": sorted(chosen[n_train : n_train + n_val]),
                 "test": sorted(chosen[n_train + n_val :]),

@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from p2v.synth.categories import SYNSET_NAMES
+from p2v.synth.categories import TAXONOMY_NAMES
 from p2v.synth.raycast import random_light, render_view
 from p2v.synth.views import sample_r2n2_metadata
 
@@ -49,7 +49,7 @@ def render_preview(path: str | os.PathLike, synsets: list[str], object_seeds: di
             for az, el, ip, ratio, _ in sample_r2n2_metadata(rng, views):
                 K, R, t = r2n2_camera(az, el, ip, ratio, size)
                 imgs.append(render_view(obj, K, R, t, size, size, random_light(rng, R), supersample=2))
-        rows.append((f"{sid}\n{SYNSET_NAMES[sid]}", imgs))
+        rows.append((f"{sid}\n{TAXONOMY_NAMES[sid]}", imgs))
     sheet = contact_sheet(rows, size)
     with atomic_path(path) as tmp:
         Image.fromarray(sheet).save(tmp)

@@ -6,6 +6,11 @@ only at ray hits. Kinds: value-noise fBm, stripes (noise-warped), 3-D checker, m
 lattice dots, and a cell mosaic. Every kind gets a fine high-contrast detail layer so that
 SIFT finds features at 512² even on flat-looking parts. Palettes are drawn independently of
 the category, so colour carries no class information.
+
+:data:`OOD_KINDS` ("wood": noise-warped growth rings about an axis, "lines": thin lines of a
+3-D grid) are kept out of training: :func:`random_texture` never draws them; only the
+out-of-distribution shape family (:mod:`p2v.synth.families`) is textured with them, through
+:func:`random_ood_texture`.
 """
 
 from __future__ import annotations
@@ -16,7 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-KINDS = ("noise", "stripes", "checker", "marble", "dots", "cells")
+KINDS = ("noise", "stripes", "checker", "marble", "dots", "cells")  # what random_texture draws
+OOD_KINDS = ("wood", "lines")  # kept out of training: only random_ood_texture draws them
 
 _M1, _M2, _M3 = np.uint32(0x9E3779B1), np.uint32(0x85EBCA77), np.uint32(0xC2B2AE3D)
 
@@ -161,7 +167,7 @@ class SolidTexture:
     """A solid texture: ``texture(points (N, 3)) -> (N, 3)`` albedo in [0, 1].
 
     Attributes:
-        kind: one of :data:`KINDS`.
+        kind: one of :data:`KINDS` or :data:`OOD_KINDS`.
         palette: ``(K, 3)`` colours.
         frequency: pattern cycles per object unit (the object's diagonal is 1).
         rotation, offset: orientation and phase of the pattern.
@@ -254,6 +260,19 @@ class SolidTexture:
             pal = self._palette_rows()
             pick = (_hash3(ci[0], ci[1], ci[2], self.salt + 29) * pal.shape[1]).astype(np.int64)
             col = pal[:, np.minimum(pick, pal.shape[1] - 1)]
+        elif kind == "wood":  # rings about the pattern's y axis, warped by noise, sharp late-wood edges
+            r = np.sqrt(q[0] * q[0] + q[2] * q[2])
+            warp = fbm_t(q * np.float32(0.35), self.salt + 37, 2)
+            warp *= np.float32(1.2)
+            r += warp
+            r -= np.floor(r)
+            col = self._mix(r ** np.float32(3.0))
+        elif kind == "lines":  # thin lines where the surface cuts the planes of a 3-D grid
+            on = np.abs(q[0] - np.round(q[0])) < np.float32(0.07)
+            for a in (1, 2):
+                on |= np.abs(q[a] - np.round(q[a])) < np.float32(0.07)
+            pal = self._palette_rows()
+            col = np.where(on[None, :], pal[:, -1:], pal[:, :1])
         else:
             raise ValueError(f"unknown texture kind {kind!r}")
         if self.detail > 0:
@@ -282,6 +301,25 @@ def random_texture(rng: np.random.Generator) -> SolidTexture:
         rotation=_random_rotation(rng),
         offset=rng.uniform(-100, 100, size=3),
         detail=float(rng.uniform(0.25, 0.45)),
+        detail_frequency=float(rng.uniform(40, 80)),
+        salt=int(rng.integers(0, 2**31)),
+    )
+
+
+def random_ood_texture(rng: np.random.Generator) -> SolidTexture:
+    """A texture of a kept-out kind (:data:`OOD_KINDS`), random palette, scale and orientation.
+
+    For the out-of-distribution evaluation family only: no training object is textured with it.
+    """
+    kind = OOD_KINDS[int(rng.integers(len(OOD_KINDS)))]
+    freq = {"wood": (4, 12), "lines": (6, 14)}[kind]
+    return SolidTexture(
+        kind=kind,
+        palette=random_palette(rng, int(rng.integers(2, 4))),
+        frequency=float(rng.uniform(*freq)),
+        rotation=_random_rotation(rng),
+        offset=rng.uniform(-100, 100, size=3),
+        detail=float(rng.uniform(0.2, 0.4)),
         detail_frequency=float(rng.uniform(40, 80)),
         salt=int(rng.integers(0, 2**31)),
     )
