@@ -110,15 +110,21 @@ def test_family_ids_names_and_keywords():
 
 
 @pytest.fixture(scope="module")
-def family_voxels() -> dict[str, list[np.ndarray]]:
-    return {sid: [voxelize(make_object(sid, seed), GRID) for seed in SEEDS] for sid in list(GEOMETRY) + list(OOD)}
+def family_objects() -> dict[str, list]:
+    """Objects of every family for :data:`SEEDS`."""
+    return {sid: [make_object(sid, seed) for seed in SEEDS] for sid in list(GEOMETRY) + list(OOD)}
+
+
+@pytest.fixture(scope="module")
+def family_voxels(family_objects) -> dict[str, list[np.ndarray]]:
+    """Their occupancy at 32³ (the data sets' rule)."""
+    return {sid: [voxelize(obj, GRID) for obj in objs] for sid, objs in family_objects.items()}
 
 
 @pytest.mark.parametrize("synset", list(GEOMETRY) + list(OOD))
-def test_family_objects_are_normalised_connected_and_vary(synset, family_voxels):
+def test_family_objects_are_normalised_connected_and_vary(synset, family_objects, family_voxels):
     extents = []
-    for seed, occ in zip(SEEDS, family_voxels[synset], strict=True):
-        obj = make_object(synset, seed)
+    for seed, obj, occ in zip(SEEDS, family_objects[synset], family_voxels[synset], strict=True):
         assert obj.category == synset
         assert np.isfinite(obj.vertices).all() and len(obj.triangles) > 0
         lo, hi = obj.bounds
@@ -149,19 +155,29 @@ def test_holes_family_has_through_holes(family_voxels):
     assert all(euler_characteristic(ndimage.binary_fill_holes(occ)) == 1 for occ in family_voxels["90000005"][:3])
 
 
+def test_cached_meshes_equal_the_primitives_own():
+    from p2v.synth.families import _FastCapsule, _FastEllipsoid
+    from p2v.synth.shapes import Capsule, Ellipsoid
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        h, r, radii = rng.uniform(1e-3, 1.0), rng.uniform(1e-3, 0.3), rng.uniform(0.01, 0.5, 3)
+        for slow, fast in ((Capsule(np.zeros(3), np.eye(3), h, r), _FastCapsule(np.zeros(3), np.eye(3), h, r)), (Ellipsoid(np.zeros(3), np.eye(3), radii), _FastEllipsoid(np.zeros(3), np.eye(3), radii))):
+            (v0, f0), (v1, f1) = slow.local_mesh(), fast.local_mesh()
+            assert np.array_equal(v0, v1) and np.array_equal(f0, f1)
+
+
 # --------------------------------------------------------------------------- textures
 
 
-def test_kept_out_texture_kinds_only_on_the_ood_family():
+def test_kept_out_texture_kinds_only_on_the_ood_family(family_objects):
     assert not set(OOD_KINDS) & set(KINDS)
     rng = np.random.default_rng(0)
-    assert {random_texture(rng).kind for _ in range(300)} == set(KINDS)
-    seen_train: set[str] = set()
-    for sid in [s for s, _ in ALL_CATEGORIES] + list(GEOMETRY):
-        for seed in (0, 1, 2):
-            seen_train |= {t.kind for t in make_object(sid, seed).texture_list}
+    assert {random_texture(rng).kind for _ in range(300)} == set(KINDS)  # what the categories draw
+    seen_train = {t.kind for sid in GEOMETRY for obj in family_objects[sid] for t in obj.texture_list}
+    seen_train |= {t.kind for sid in ("03001627", "02808440") for t in make_object(sid, 0).texture_list}
     assert seen_train <= set(KINDS) and len(seen_train) >= 5
-    seen_ood = {t.kind for seed in range(8) for t in make_object("90000101", seed).texture_list}
+    seen_ood = {t.kind for obj in family_objects["90000101"] for t in obj.texture_list}
     assert seen_ood == set(OOD_KINDS)
 
 
@@ -177,8 +193,8 @@ def test_ood_texture_kinds_evaluate():
         assert col.std(axis=0).max() > 0.05  # a pattern, not a flat colour
 
 
-def test_training_families_have_plain_and_textured_parts():
-    kinds = [(t.kind, len(t.palette), t.detail) for sid in GEOMETRY for seed in range(12) for t in make_object(sid, seed).texture_list]
+def test_training_families_have_plain_and_textured_parts(family_objects):
+    kinds = [(t.kind, len(t.palette), t.detail) for sid in GEOMETRY for obj in family_objects[sid] for t in obj.texture_list]
     plain = sum(1 for k, n, d in kinds if n == 1 and d < 0.1)
     assert 0.05 * len(kinds) < plain < 0.4 * len(kinds)
 

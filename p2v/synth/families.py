@@ -62,6 +62,62 @@ GEOMETRY_FAMILIES: list[tuple[str, str]] = [
 OOD_FAMILIES: list[tuple[str, str]] = [("90000101", "ood-knots")]
 FAMILIES: list[tuple[str, str]] = GEOMETRY_FAMILIES + OOD_FAMILIES
 
+# --------------------------------------------------------------------------- fast meshes
+
+
+class _FastCapsule(Capsule):
+    """A :class:`Capsule` whose mesh is built from a cached template: the same vertices and triangles, bit for bit.
+
+    The base class revolves its profile in Python per part (16 ms); the tubes of the
+    families have dozens of capsules. Every capsule mesh has the same topology, and its
+    vertices are the template's rings scaled by the profile (the same float operations).
+    """
+
+    _faces: np.ndarray | None = None
+    _angles = np.linspace(-math.pi / 2, 0, 9)
+    _ring = None
+
+    def local_mesh(self):
+        cls = _FastCapsule
+        if cls._faces is None:
+            cls._faces = Capsule(np.zeros(3), np.eye(3), 0.5, 0.1).local_mesh()[1]
+            ang = np.linspace(0.0, 2 * math.pi, 32, endpoint=False)
+            cls._ring = np.stack([np.cos(ang), np.zeros_like(ang), np.sin(ang)], axis=1)
+        a = self._angles
+        prof = [(self.radius * math.cos(t), -self.h + self.radius * math.sin(t)) for t in a]
+        prof += [(self.radius * math.cos(t), self.h + self.radius * math.sin(t)) for t in -a[::-1]]
+        radii = np.array([r for r, _ in prof[1:-1]])
+        ys = np.array([y for _, y in prof[1:-1]])
+        rings = cls._ring[None] * radii[:, None, None]
+        rings[:, :, 1] += ys[:, None]
+        v = np.concatenate([[[0.0, prof[0][1], 0.0]], rings.reshape(-1, 3), [[0.0, prof[-1][1], 0.0]]])
+        return v, cls._faces
+
+
+class _FastEllipsoid(Ellipsoid):
+    """An :class:`Ellipsoid` whose unit icosphere is built once (the same mesh, bit for bit)."""
+
+    _unit: tuple[np.ndarray, np.ndarray] | None = None
+
+    def local_mesh(self):
+        if _FastEllipsoid._unit is None:
+            import trimesh
+
+            s = trimesh.creation.icosphere(subdivisions=4)
+            _FastEllipsoid._unit = (np.asarray(s.vertices), np.asarray(s.faces, dtype=np.int64))
+        v, f = _FastEllipsoid._unit
+        return v * self.radii, f
+
+
+def fast_meshes(P: Parts) -> None:
+    """Swap the capsules and ellipsoids of ``P`` for their cached-mesh twins (same solids, same meshes)."""
+    for k, (prim, group) in enumerate(P.items):
+        if type(prim) is Capsule:
+            P.items[k] = (_FastCapsule(prim.center, prim.R, prim.h, prim.radius), group)
+        elif type(prim) is Ellipsoid:
+            P.items[k] = (_FastEllipsoid(prim.center, prim.R, prim.radii), group)
+
+
 # --------------------------------------------------------------------------- helpers
 
 
@@ -624,13 +680,25 @@ def ood_knots(P: Parts) -> None:
     rotate_all(P, random_rotation(P))
 
 
+def _with_fast_meshes(gen: Callable[[Parts], None]) -> Callable[[Parts], None]:
+    def run(P: Parts) -> None:
+        gen(P)
+        fast_meshes(P)
+
+    run.__name__, run.__doc__ = gen.__name__, gen.__doc__
+    return run
+
+
 FAMILY_GENERATORS: dict[str, Callable[[Parts], None]] = {
-    "90000001": geo_compose,
-    "90000002": geo_thin,
-    "90000003": geo_concave,
-    "90000004": geo_holes,
-    "90000005": geo_blobs,
-    "90000101": ood_knots,
+    sid: _with_fast_meshes(gen)
+    for sid, gen in (
+        ("90000001", geo_compose),
+        ("90000002", geo_thin),
+        ("90000003", geo_concave),
+        ("90000004", geo_holes),
+        ("90000005", geo_blobs),
+        ("90000101", ood_knots),
+    )
 }
 OOD_SYNSETS = frozenset(s for s, _ in OOD_FAMILIES)
 
