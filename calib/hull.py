@@ -65,6 +65,39 @@ def silhouette_samples(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_siz
     return sampled[:, 0, 0]
 
 
+def dilate_to_footprint(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, center: Tensor, voxel_size: Tensor) -> Tensor:
+    """Silhouettes grown by half a voxel's image footprint, so that sampling them at voxel centres
+    tests whether the voxel's projection *touches* the silhouette.
+
+    Carving by centres alone removes every voxel whose centre falls outside a silhouette,
+    including voxels the object occupies in part (thin parts, the rim of every shape): on
+    the project's renders that leaves out about a quarter of the true voxels at 8 views. A
+    voxel of side ``s`` at depth ``z`` covers about ``s·|fx|/z`` pixels; growing the
+    silhouette by half of that (a max pool, per view) keeps every voxel the object touches,
+    which is the visual hull of the voxelised object (it contains the object's voxels).
+
+    Args:
+        masks: ``(N, 1, h, w)`` silhouettes of images of size ``image_size`` ``(N, 2)``.
+        K, R: ``(N, 3, 3)``; t: ``(N, 3)``.
+        center: ``(N, 3)`` the grid's centre in world coordinates (its depth sets the footprint).
+        voxel_size: ``(N,)`` the side of one voxel in world units.
+
+    Returns:
+        ``(N, 1, h, w)`` grown silhouettes.
+    """
+    n = masks.shape[0]
+    z = (R.float() @ center.float().unsqueeze(-1)).squeeze(-1)[:, 2] + t.float()[:, 2]
+    pixels = voxel_size.float() * K.float()[:, 0, 0].abs() / z.clamp_min(1e-6) * (masks.shape[-1] / image_size.float()[:, 0])
+    radius = torch.round(pixels / 2).clamp(0, 32).long()
+    out = masks.clone()
+    for r in radius.unique().tolist():
+        if r > 0:
+            pick = (radius == r).nonzero()[:, 0]
+            out[pick] = F.max_pool2d(masks[pick], 2 * r + 1, stride=1, padding=r)
+    assert out.shape[0] == n
+    return out
+
+
 @dataclass
 class HullGrids:
     """What :func:`carve` returns, per sample: ``fraction`` and ``hull`` ``(B, R, R, R)`` in [0, 1] (module docstring)."""
@@ -77,8 +110,12 @@ class HullGrids:
         return self.hull >= threshold
 
 
-def carve(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, centers: Tensor) -> HullGrids:
+def carve(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, centers: Tensor, footprint: bool = False) -> HullGrids:
     """Carve the grids of ``B`` samples from their ``V`` silhouettes each.
+
+    ``footprint``: keep voxels whose projection touches every silhouette (the masks grown by
+    :func:`dilate_to_footprint`), not only those whose centre projects inside: the hull then
+    contains the voxelised object. Default: centres only.
 
     Args:
         masks: ``(B, V, 1, h, w)`` silhouettes in [0, 1].
@@ -95,13 +132,24 @@ def carve(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, ce
     if centers.ndim != 5 or centers.shape[0] != b or centers.shape[-1] != 3:
         raise ValueError(f"centers must be ({b}, R, R, R, 3), got {tuple(centers.shape)}")
     res = centers.shape[1]
+    flat = masks.flatten(0, 1)
+    if footprint:
+        flat = dilate_to_footprint(flat, K.flatten(0, 1), R.flatten(0, 1), t.flatten(0, 1), image_size.flatten(0, 1), *grid_center_and_voxel(centers, v))
     s = silhouette_samples(
-        masks.flatten(0, 1), K.flatten(0, 1), R.flatten(0, 1), t.flatten(0, 1), image_size.flatten(0, 1), centers.reshape(b, -1, 3)
+        flat, K.flatten(0, 1), R.flatten(0, 1), t.flatten(0, 1), image_size.flatten(0, 1), centers.reshape(b, -1, 3)
     ).reshape(b, v, res, res, res)
     return HullGrids(fraction=s.mean(dim=1), hull=s.prod(dim=1))
 
 
-def visual_hull(masks: Tensor, cameras: Cameras, centers: Tensor, threshold: float = 0.5) -> Tensor:
+def grid_center_and_voxel(centers: Tensor, views: int = 1) -> tuple[Tensor, Tensor]:
+    """Centre ``(B·views, 3)`` and voxel side ``(B·views,)`` of cube grids given by their voxel centres ``(B, R, R, R, 3)``."""
+    res = centers.shape[1]
+    center = centers.reshape(centers.shape[0], -1, 3).mean(dim=1)
+    side = (centers[:, -1, 0, 0, 0] - centers[:, 0, 0, 0, 0]) / max(res - 1, 1)
+    return center.repeat_interleave(views, dim=0), side.repeat_interleave(views, dim=0)
+
+
+def visual_hull(masks: Tensor, cameras: Cameras, centers: Tensor, threshold: float = 0.5, footprint: bool = False) -> Tensor:
     """The visual hull of one object: bool ``(R, R, R)`` voxels inside every silhouette.
 
     Args:
@@ -110,6 +158,9 @@ def visual_hull(masks: Tensor, cameras: Cameras, centers: Tensor, threshold: flo
         centers: ``(R, R, R, 3)`` world voxel centres (``GridPlacement.centers()``).
         threshold: a voxel is kept where the product of its sampled silhouette values is at
             least this (0.5: inside every silhouette, to the pixel).
+        footprint: keep a voxel where its projection touches every silhouette (the hull
+            then contains the voxelised object: what the accuracy tables compare with), not
+            only where its centre projects inside (the default; :func:`carve`).
     """
     masks = torch.as_tensor(masks)
     if masks.ndim != 3:
@@ -123,5 +174,6 @@ def visual_hull(masks: Tensor, cameras: Cameras, centers: Tensor, threshold: flo
         cameras.t[None],
         cameras.size[None],
         torch.as_tensor(centers)[None],
+        footprint=footprint,
     )
     return grids.occupancy(threshold)[0]

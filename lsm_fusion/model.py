@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from calib.hull import silhouette_samples
+from calib.hull import dilate_to_footprint, grid_center_and_voxel, silhouette_samples
 from lsm_fusion.gru import ConvGRU3d
 from lsm_fusion.unet2d import build_image_encoder
 from lsm_fusion.unet3d import UNet3d, conv3d_bn_relu
@@ -75,6 +75,9 @@ class LSMConfig:
         prior_input: the uncalibrated route's reconstruction (Pix2Vox++, in the grid's frame)
             as one more input channel of the 3D U-Net and of that skip; absent (all zeros,
             "no opinion") when not given, so one model serves with and without it.
+        hull_footprint: sample the silhouettes grown by half a voxel's footprint
+            (:func:`calib.hull.dilate_to_footprint`): a voxel counts as inside a silhouette
+            when its projection touches it, so thin parts and rims survive the hull.
     """
 
     encoder: str = "unet"
@@ -90,6 +93,7 @@ class LSMConfig:
     silhouette_input: bool = False
     hull_input: bool = False
     prior_input: bool = False
+    hull_footprint: bool = False
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -288,7 +292,10 @@ class LSMFusionNet(nn.Module):
         samples = None
         if cfg.needs_masks:
             res = cfg.resolution
-            samples = silhouette_samples(masks.flatten(0, 1).float(), Kf, Rf, tf, sizef, centers.reshape(b, -1, 3))
+            flat = masks.flatten(0, 1).float()
+            if cfg.hull_footprint:
+                flat = dilate_to_footprint(flat, Kf, Rf, tf, sizef, *grid_center_and_voxel(centers, v))
+            samples = silhouette_samples(flat, Kf, Rf, tf, sizef, centers.reshape(b, -1, 3))
             samples = samples.reshape(b * v, res, res, res)
             if cfg.silhouette_input:
                 grids = torch.cat([grids, samples.unsqueeze(1).to(grids.dtype)], dim=1)

@@ -14,6 +14,8 @@ model runs through the inference fast path (``EvalConfig.fast``, see
 
 from __future__ import annotations
 
+import contextlib
+
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -74,7 +76,7 @@ def evaluate(model: nn.Module, route, dataset, cfg: EvalConfig, device: torch.de
     from p2v.train import to_device
 
     device = torch.device(device)
-    model = inference_model(model, device, cfg.bf16, cfg.fast)
+    model = None if model is None else inference_model(model, device, cfg.bf16, cfg.fast)  # None: a route without a network (the visual hull)
     loader = skip_bad_samples(DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers, collate_fn=collate), dataset)
     from p2v.synth.categories import SYNSET_NAMES  # the 13 and the held-out categories
 
@@ -87,7 +89,7 @@ def evaluate(model: nn.Module, route, dataset, cfg: EvalConfig, device: torch.de
             raise P2VError(f"evaluation needs {counts[-1]} views per sample, the data set yields {batch['images'].shape[1]}")
         batch = to_device(batch, device)
         t0 = time.perf_counter()
-        with inference_autocast(model, device):
+        with inference_autocast(model, device) if model is not None else contextlib.nullcontext():
             preds = predict_view_counts(model, route, batch, counts)
         seconds += time.perf_counter() - t0
         n_samples += batch["images"].shape[0]

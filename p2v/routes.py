@@ -195,3 +195,36 @@ def route_for_model(model: nn.Module, name: str, device: str | torch.device = "c
     if getattr(getattr(model, "config", None), "prior_input", False):
         return PriorRoute(route, UncalibratedPrior(prior_model, device))
     return route
+
+
+class VisualHullRoute:
+    """Silhouette carving (:mod:`calib.hull`) behind the route interface: the classical anchor of the calibrated route.
+
+    No network: the voxels whose projection touches every view's silhouette
+    (``batch["masks"]``, the same masks, cameras and grid the calibrated model gets;
+    ``calib.hull.carve(..., footprint=True)``: the hull contains the voxelised object), as
+    0/1 occupancy. ``model`` is ignored (pass ``None``).
+    """
+
+    name = "visual-hull"
+    needs_cameras = True
+
+    def forward(self, model: nn.Module | None, batch: dict[str, Any], views: int, with_loss: bool = False) -> RouteOutput:
+        from calib.hull import carve
+        from lsm_fusion.unproject import grid_centers
+
+        for key in ("masks", "K", "R", "t", "image_size", "grid_translate", "grid_scale", "voxels"):
+            if key not in batch:
+                raise P2VError(f"the visual hull needs masks, cameras and the grid placement; the batch has no {key!r}")
+        res = batch["voxels"].shape[-1]
+        centers = grid_centers(batch["grid_translate"].float(), batch["grid_scale"].float(), res)
+        grids = carve(
+            batch["masks"][:, :views].float(),
+            batch["K"][:, :views].float(),
+            batch["R"][:, :views].float(),
+            batch["t"][:, :views].float(),
+            batch["image_size"][:, :views].float(),
+            centers,
+            footprint=True,
+        )
+        return RouteOutput(grids.occupancy().float())

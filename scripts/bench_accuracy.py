@@ -13,7 +13,14 @@ category, threshold chosen on val: ``p2v.baseline``), and writes
 
 Checkpoints of the uncalibrated route can also be re-fused: ``LABEL=CHECKPOINT@avg`` runs the
 checkpoint's encoder and decoder with average fusion (the paper's "avg" ablation, which has
-no parameters to train).
+no parameters to train). A calibrated checkpoint that takes the uncalibrated prior
+(``prior_input``) gets it from the bundled Pix2Vox++/F; ``LABEL=CHECKPOINT@noprior`` runs it
+without. ``LABEL=hull`` is the visual hull (silhouette carving, :mod:`calib.hull`) from the
+same masks and true cameras: the classical anchor of the calibrated rows.
+
+``--floor-data ROOT`` fits the floor on another root (the training set, when ``--data`` is
+an evaluation root of unseen objects); categories that root has no training objects of
+(the held-out categories, shape families) get the mean of all its training grids.
 
     python scripts/bench_accuracy.py --data data/r2n2 --out docs/results/accuracy \\
         F-mctx=runs/f32-mctx/best F-avg=runs/f32-mctx/best@avg LSM-Ctx-Fusion=runs/lsm-mctx/best
@@ -45,7 +52,11 @@ def _load(spec: str):
     from p2v.checkpoint import load_checkpoint, resolve_model
 
     path, _, fusion = spec.partition("@")
+    if path == "hull":
+        return None, {"route": "visual-hull", "model_config": {"resolution": 32}}
     model, meta = load_checkpoint(resolve_model(path, "uncalibrated"))
+    if fusion == "noprior":
+        return model, {**meta, "no_prior": True}
     if fusion:
         from p2v.models import ModelConfig, Pix2VoxPP
 
@@ -59,6 +70,25 @@ def _load(spec: str):
     return model, meta
 
 
+def _with_pooled_floor(base, data: str):
+    """``base`` with a floor for every category of ``data``'s test split that it has no training
+    objects of: the mean of all its training grids (weighted by their counts), thresholded at
+    the median of its categories' thresholds."""
+    import json
+
+    import numpy as np
+
+    split = json.loads((Path(data) / "split.json").read_text())
+    missing = [c["taxonomy_id"] for c in split if c.get("test") and c["taxonomy_id"] not in base.means]
+    if missing:
+        total = sum(base.train_counts.values())
+        pooled = sum(base.means[t] * (base.train_counts[t] / total) for t in base.means).astype(np.float32)
+        threshold = float(np.median(list(base.thresholds.values())))
+        for t in missing:
+            base.means[t], base.thresholds[t], base.train_counts[t] = pooled, threshold, 0
+    return base
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("models", nargs="+", help="LABEL=CHECKPOINT[@FUSION]")
@@ -68,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-objects-per-category", type=int)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--title", default="")
+    ap.add_argument("--floor-data", help="root whose training split the floor is fitted on (default: --data)")
     args = ap.parse_args(argv)
 
     from p2v.baseline import CategoryMeanBaseline
@@ -76,10 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     from p2v.evaluate import EvalConfig, evaluate
     from p2v.io import write_json, write_text
     from p2v.plots import markdown_table, plot_iou_vs_views
-    from p2v.routes import get_route
+    from p2v.routes import VisualHullRoute, get_route, route_for_model
 
     out = Path(args.out)
-    floor = CategoryMeanBaseline.fit(args.data).score(args.data, "test", max_objects_per_category=args.max_objects_per_category)
+    base = CategoryMeanBaseline.fit(args.floor_data or args.data)
+    floor = _with_pooled_floor(base, args.data).score(args.data, "test", max_objects_per_category=args.max_objects_per_category)
     results: dict[str, Any] = {"data": str(args.data), "views": args.views, "floor": floor, "models": {}}
     for item in args.models:
         label, _, spec = item.partition("=")
@@ -91,7 +123,13 @@ def main(argv: list[str] | None = None) -> int:
             preprocess=Preprocess(train=False), random_views=False, max_objects_per_category=args.max_objects_per_category,
         )
         t0 = time.perf_counter()
-        summary = evaluate(model, get_route(meta["route"]), ds, EvalConfig(view_counts=tuple(args.views), workers=args.workers))
+        if meta["route"] == "visual-hull":
+            route = VisualHullRoute()
+        elif meta.get("no_prior"):
+            route = get_route(meta["route"])
+        else:
+            route = route_for_model(model, meta["route"])
+        summary = evaluate(model, route, ds, EvalConfig(view_counts=tuple(args.views), workers=args.workers))
         entry = {
             "checkpoint": spec,
             "route": meta["route"],

@@ -192,3 +192,44 @@ def test_freeze_per_view_trains_only_the_3d_part():
     assert all(id(p) in trainable for p in model.unet3d.parameters()) and id(model.grid_skip.weight) in trainable
     (free,) = default_stages("calibrated", 0, 2, 4, freeze=True)
     assert not free.freeze_encoder_decoder  # the calibrated route trains end to end unless asked
+
+
+def test_visual_hull_route_evaluates_without_a_network(tmp_path):
+    """The hull row of the accuracy tables: p2v.evaluate with model=None and VisualHullRoute on the example objects."""
+    from pathlib import Path
+
+    from p2v.data.r2n2 import R2N2Dataset
+    from p2v.evaluate import EvalConfig, evaluate
+    from p2v.routes import VisualHullRoute
+
+    root = Path(__file__).resolve().parents[1] / "p2v" / "examples" / "sample"
+    ds = R2N2Dataset(root, split="test", n_views=8, random_views=False, preprocess=Preprocess(train=False))
+    summary = evaluate(None, VisualHullRoute(), ds, EvalConfig(view_counts=(1, 2, 8), workers=0), progress=False)
+    iou = {n: summary["results"][str(n)]["mean_over_samples"]["iou@0.3"] for n in (1, 2, 8)}
+    # Carving only removes: more views, a tighter hull and a higher IoU; one view is a cone.
+    assert iou[1] < 0.3 < iou[8] and iou[1] < iou[2] < iou[8]
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=3, collate_fn=__import__("p2v.data.r2n2", fromlist=["collate"]).collate)))
+    occ = VisualHullRoute().forward(None, batch, 8).volume.bool()
+    gt = batch["voxels"].bool()
+    # The hull contains (almost all of) the voxelised object: voxels are kept where their projection touches every silhouette.
+    assert float((occ & gt).sum() / gt.sum()) > 0.95
+
+
+def test_footprint_hull_contains_the_voxelised_object():
+    """Centre carving drops voxels the object only partly fills; footprint carving keeps them (recall ~1) at little cost in IoU."""
+    from pathlib import Path
+
+    from calib.hull import carve
+    from p2v.data.r2n2 import R2N2Dataset, collate
+
+    root = Path(__file__).resolve().parents[1] / "p2v" / "examples" / "sample"
+    ds = R2N2Dataset(root, split="test", n_views=8, random_views=False, preprocess=Preprocess(train=False))
+    b = collate([ds[i] for i in range(len(ds))])
+    centers = grid_centers(b["grid_translate"], b["grid_scale"], 32)
+    gt = b["voxels"].bool()
+    args = (b["masks"], b["K"], b["R"], b["t"], b["image_size"], centers)
+    recall = {}
+    for fp in (False, True):
+        occ = carve(*args, footprint=fp).occupancy()
+        recall[fp] = float((occ & gt).sum() / gt.sum())
+    assert recall[False] < 0.85 < 0.97 < recall[True]
