@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 
 from p2v.io import atomic_path
@@ -25,11 +25,13 @@ def plot_iou_vs_views(
     title: str = "",
     ylabel: str = "IoU",
     dpi: int = 150,
+    dashed: Collection[str] = (),
 ) -> Path:
     """One line per route/model: ``results = {label: {n_views: value}}``.
 
     The x axis is the number of views on a log2 scale (like the paper's figure) with ticks
     at exactly the view counts present; markers on the measured points, a grid, a legend.
+    Labels in ``dashed`` are drawn dashed (reference lines: the visual hull, a floor).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -45,7 +47,8 @@ def plot_iou_vs_views(
         if not pts:
             continue
         views.update(n for n, _ in pts)
-        ax.plot([n for n, _ in pts], [v for _, v in pts], marker=_MARKERS[k % len(_MARKERS)], linewidth=1.6, markersize=5, label=str(label))
+        style = "--" if label in dashed else "-"
+        ax.plot([n for n, _ in pts], [v for _, v in pts], style, marker=_MARKERS[k % len(_MARKERS)], linewidth=1.6, markersize=5, label=str(label))
     if any(n <= 0 for n in views):
         raise ValueError(f"plot_iou_vs_views: view counts must be positive, got {sorted(views)}")
     ax.set_xscale("log", base=2)

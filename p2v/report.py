@@ -423,13 +423,14 @@ def build_compare_html(result: Mapping[str, Any], store: PredictionStore | None 
         for n, e in per.items():
             fs = "–" if e.get("fscore") is None else f"{e['fscore']:.4f}"
             reg = f"{e['views_registered_mean']:.1f}" if "views_registered_mean" in e else "–"
+            pose_s = f"{e['pose_seconds_per_object']:.2f}" if "pose_seconds_per_object" in e else "–"
             rows.append(
                 f"<tr><td>{_esc(route)}</td><td>{_esc(n)}</td><td>{e['iou']:.4f}</td><td>{fs}</td><td>{e['objects']}</td>"
-                f"<td>{e.get('failed_poses', 0)}</td><td>{reg}</td><td>{e['seconds_per_object']:.3f}</td></tr>"
+                f"<td>{e.get('failed_poses', 0)}</td><td>{reg}</td><td>{pose_s}</td><td>{e['seconds_per_object']:.3f}</td></tr>"
             )
     table = (
         "<table class=\"grid\"><tr><th>route</th><th>views</th><th>IoU</th><th>F-Score@1%</th><th>objects</th><th>failed poses</th>"
-        f"<th>views registered</th><th>s/object</th></tr>{''.join(rows)}</table>"
+        f"<th>views registered</th><th>s/object (poses)</th><th>s/object (reconstruction)</th></tr>{''.join(rows)}</table>"
     )
     plot = f"<img src=\"data:image/png;base64,{base64.b64encode(plot_png).decode('ascii')}\" alt=\"IoU against views\" style=\"width: 440px\">" if plot_png else ""
     body = [f"<h1>{_esc(title)}</h1>", f"<p>{_esc(result.get('data', ''))} [{_esc(result.get('subset', ''))}], IoU at p ≥ {thr:g}.</p>", f"<div class=\"side\">{table}{plot}</div>"]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +123,77 @@ def test_compare_writes_table_json_and_plot(checkpoints, tmp_path, capsys):
     assert (out / "compare.png").stat().st_size > 1000 and (out / "compare.md").read_text().count("|") > 10
     assert "uncalibrated" in capsys.readouterr().out
 
+
+def test_compare_visual_hull_rows_and_per_row_timings(checkpoints, tmp_path, monkeypatch):
+    """The visual-hull rows carve the same masks with the same cameras on the voxel file's grid (checked
+    against calib.hull fed from the raw PNG alpha); rows sharing a pose source share its poses and their
+    cost; every row that reconstructs reports its own reconstruction time (calibrated-shape was 0.000).
+    The shape prior is replaced by the true cameras here (fast, exact; tests/test_shape_poses.py runs it)."""
+    from calib import Cameras
+    from calib.hull import visual_hull
+    from p2v import pose_prior
+    from p2v.compare import pre_crop
+    from p2v.data.augment import Preprocess
+    from p2v.data.r2n2 import R2N2Dataset
+    from p2v.grid import GridPlacement
+    from p2v.metrics import iou
+
+    s = R2N2Dataset(str(EXAMPLE), split="test", n_views=4, resolution=32, categories=["02958343"], preprocess=Preprocess(train=False), random_views=False)[0]
+    cams = Cameras(s["K"], s["R"], s["t"], s["image_size"])
+    calls = []
+
+    def true_poses(volume, placement, masks, K, colmap=None, options=None):
+        calls.append(len(masks))
+        return pose_prior.PoseChoice("shape", list(range(len(masks))), cams[: len(masks)], ["true cameras (test)"])
+
+    monkeypatch.setattr(pose_prior, "poses_for_sample", true_poses)
+    out = tmp_path / "cmp"
+    routes = ["uncalibrated", "calibrated-shape", "visual-hull-gt", "visual-hull-shape"]
+    rc = main(["compare", "--data", str(EXAMPLE), "--views", "1", "4", "--routes", *routes, "--categories", "02958343", "--no-fscore",
+               "--model", str(checkpoints["uncalibrated"]), "--lsm-model", str(checkpoints["calibrated"]), "--out", str(out)])
+    assert rc == 0 and calls == [4]  # one pose estimate for the two shape rows (none at one view)
+    res = json.loads((out / "compare.json").read_text())["routes"]
+    masks = pose_prior.dataset_view_masks(EXAMPLE, "02958343", s["model_id"], s["view_ids"].tolist(), pre_crop(Preprocess(train=False)))
+    grid = GridPlacement(32, tuple(s["grid_translate"].tolist()), float(s["grid_scale"]))
+    for n in (1, 4):
+        hull = visual_hull(masks[:n], cams[:n], grid.centers(), footprint=True)
+        expected = float(iou(hull.float()[None], s["voxels"][None], thresholds=(0.3,))[0, 0])
+        assert abs(res["visual-hull-gt"][str(n)]["iou"] - expected) < 1e-6
+    assert res["visual-hull-gt"]["4"]["iou"] > 0.6 > res["visual-hull-gt"]["1"]["iou"]  # measured 0.699 / 0.178: carving needs views
+    gt4, shape4, hull4 = res["visual-hull-gt"]["4"], res["calibrated-shape"]["4"], res["visual-hull-shape"]["4"]
+    assert hull4["iou"] == gt4["iou"] and hull4["rotation_error_deg_median"] < 1e-3
+    assert "pose_seconds_per_object" not in gt4 and gt4["failed_poses"] == 0 and gt4["seconds_per_object"] > 0
+    for key in ("pose_seconds_per_object", "pose_branches", "failed_poses", "rotation_error_deg_median"):
+        assert shape4[key] == hull4[key], key  # one pose estimate, two rows
+    assert shape4["pose_branches"] == {"shape": 1} and shape4["failed_poses"] == 0
+    assert shape4["pose_seconds_per_object"] >= res["uncalibrated"]["4"]["seconds_per_object"]  # it starts from the uncalibrated prediction
+    assert shape4["seconds_per_object"] > 0.0 and shape4["iou"] != res["uncalibrated"]["4"]["iou"]  # the calibrated model ran, and was timed
+    for route in ("calibrated-shape", "visual-hull-shape"):
+        assert res[route]["1"]["failed_poses"] == 1 and res[route]["1"]["iou"] == res["uncalibrated"]["1"]["iou"]  # one view: the fallback
+    table = (out / "compare.md").read_text()
+    assert "| visual-hull-shape | 4 |" in table and "s/object (poses)" in table
+    page = (out / "compare.html").read_text()
+    assert "visual-hull-gt" in page and "s/object (reconstruction)" in page
+
+
+def test_compare_registry_a_new_row_is_one_entry(checkpoints, tmp_path, monkeypatch):
+    """A row is a (pose source, method) entry of p2v.compare.ENTRIES: one entry adds it to compare()."""
+    from p2v import compare as cmp
+
+    class FirstViewOnly:
+        key, estimates = "first-view", True
+
+        def poses(self, obj, n):
+            return cmp.Poses(obj.gt_cameras[:1], [0], "the first view's camera", seconds=0.5)
+
+    monkeypatch.setitem(cmp.ENTRIES, "visual-hull-first-view", cmp.Row(FirstViewOnly(), cmp.VISUAL_HULL))
+    cfg = cmp.CompareConfig(data=str(EXAMPLE), out=str(tmp_path), views=(1, 4), routes=("visual-hull-gt", "visual-hull-first-view"),
+                            categories=["02958343"], fscore=False, uncalibrated_model=str(checkpoints["uncalibrated"]))
+    res = cmp.compare(cfg, progress=False)["routes"]
+    assert res["visual-hull-first-view"]["4"]["iou"] == res["visual-hull-gt"]["1"]["iou"]
+    assert res["visual-hull-first-view"]["4"]["pose_seconds_per_object"] == 0.5
+    with pytest.raises(cmp.P2VError, match="unknown route"):
+        cmp.compare(cmp.CompareConfig(data=str(EXAMPLE), out=str(tmp_path), routes=("visual-hull-nothing",)), progress=False)
 
 def test_many_views_are_chunked_and_fused_exactly():
     """200 views go through encoder/decoder at most `chunk` at a time (bounded memory) and the

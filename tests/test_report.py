@@ -205,7 +205,7 @@ def _run_cli(argv: list[str]) -> None:
 
 @pytest.fixture(scope="module")
 def pages(tmp_path_factory) -> dict[str, Path]:
-    """report.html of a 3-view uncalibrated reconstruction and compare.html of two routes on
+    """report.html of a 3-view uncalibrated reconstruction and compare.html of three routes on
     the bundled example (3 objects, 1 and 2 views), plus a report with cameras and points."""
     import torch
 
@@ -214,7 +214,7 @@ def pages(tmp_path_factory) -> dict[str, Path]:
     tax, mid = "02691156", "2a330de180c2257ed4d1df2541045369"
     views = sorted((SAMPLE / "ShapeNetRendering" / tax / mid / "rendering").glob("*.png"))[:3]
     _run_cli(["reconstruct", *map(str, views), "--out", str(out / "recon"), "--no-preview", "--formats", "ply"])
-    _run_cli(["compare", "--data", str(SAMPLE), "--views", "1", "2", "--routes", "uncalibrated", "calibrated-gt", "--no-fscore", "--out", str(out / "compare")])
+    _run_cli(["compare", "--data", str(SAMPLE), "--views", "1", "2", "--routes", "uncalibrated", "calibrated-gt", "visual-hull-gt", "--no-fscore", "--out", str(out / "compare")])
     return {"report": out / "recon" / "report.html", "compare": out / "compare" / "compare.html", "cameras": _camera_report(out / "cameras.html")}
 
 
@@ -293,6 +293,21 @@ def test_compare_picks_best_median_worst():
     # gaps sorted: m2 -0.5, m1 0, m4 0 (a tie: by id), m3 +0.1, m0 +0.4 → best m0, median m4 (3rd of 5), worst m2
     assert [(role, mid) for role, mid, _ in picks] == [("best", "m0"), ("median", "m4"), ("worst", "m2")]
 
+
+def test_compare_table_reports_pose_and_reconstruction_seconds():
+    """compare.html's table: each row's time to get its cameras ("–" where they are given) and to reconstruct."""
+    from p2v.report import build_compare_html
+
+    def entry(iou, seconds, pose=None):
+        e = {"iou": iou, "fscore": None, "objects": 1, "failed_poses": 0, "seconds_per_object": seconds, "per_category": {}}
+        return e if pose is None else {**e, "pose_seconds_per_object": pose}
+
+    result = {"data": "d", "subset": "test", "objects": 1, "threshold": 0.3, "routes": {
+        "calibrated-shape": {"4": entry(0.7, 1.25, pose=3.5)}, "visual-hull-gt": {"4": entry(0.6, 0.0123)}}}
+    page = build_compare_html(result)
+    assert "<th>s/object (poses)</th><th>s/object (reconstruction)</th>" in page
+    assert "<td>calibrated-shape</td><td>4</td><td>0.7000</td><td>–</td><td>1</td><td>0</td><td>–</td><td>3.50</td><td>1.250</td>" in page
+    assert "<td>visual-hull-gt</td><td>4</td><td>0.6000</td><td>–</td><td>1</td><td>0</td><td>–</td><td>–</td><td>0.012</td>" in page
 
 def test_pages_render_in_chromium_without_requests(pages, browser):
     for name, path in pages.items():

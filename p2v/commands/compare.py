@@ -1,4 +1,11 @@
-"""``p2v compare``: every route on exactly the same objects and views → table (MD/CSV/JSON) and plot."""
+"""``p2v compare``: every route on exactly the same objects and views → table (MD/CSV/JSON), plot and page.
+
+A route is a pose source × a method (``p2v.compare.ENTRIES``): ``uncalibrated``,
+``calibrated-{gt,colmap,colmap-free,shape,auto}`` (LSM-Ctx-Fusion with the data set's, COLMAP's
+or the shape prior's cameras) and ``visual-hull-{gt,shape,colmap}`` (silhouette carving from the
+same masks and cameras). Each row reports the time to get its cameras and the time to
+reconstruct from them.
+"""
 
 from __future__ import annotations
 
@@ -7,14 +14,14 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from p2v.compare import ROUTES
+    from p2v.compare import ROUTES, CompareConfig
 
-    p = sub.add_parser("compare", help="compare uncalibrated and calibrated routes on the same data", description=__doc__)
+    p = sub.add_parser("compare", help="compare the routes (uncalibrated, calibrated with each pose source, visual hull) on the same data", description=__doc__)
     p.add_argument("--data", required=True, help="data root in the ShapeNet/R2N2 layout (with ShapeNetRenderingHR for COLMAP)")
     p.add_argument("--split", dest="split_file")
     p.add_argument("--subset", default="test", choices=["train", "val", "test"])
     p.add_argument("--views", type=int, nargs="+", default=[1, 2, 4, 8])
-    p.add_argument("--routes", nargs="+", default=["uncalibrated", "calibrated-gt", "calibrated-colmap"], choices=list(ROUTES))
+    p.add_argument("--routes", nargs="+", default=list(CompareConfig.routes), choices=list(ROUTES), help="rows of the table (default: %(default)s)")
     p.add_argument("--model", help="uncalibrated checkpoint (default: bundled)")
     p.add_argument("--lsm-model", help="calibrated checkpoint (default: bundled)")
     p.add_argument("--categories")
@@ -59,7 +66,9 @@ def write_outputs(result: dict, out: Path) -> str:
         f.write(",".join(headers) + "\n")
         for r in rows:
             f.write(",".join(r) + "\n")
-    plot_iou_vs_views({route: {int(n): e["iou"] for n, e in per.items()} for route, per in result["routes"].items()}, out / "compare.png", title=f"IoU@{result['threshold']:g} against views ({result['objects']} objects)")
+    lines = {route: {int(n): e["iou"] for n, e in per.items()} for route, per in result["routes"].items()}
+    hulls = [r for r in lines if r.startswith("visual-hull")]  # the classical anchor, dashed
+    plot_iou_vs_views(lines, out / "compare.png", title=f"IoU@{result['threshold']:g} against views ({result['objects']} objects)", dashed=hulls)
     return table
 
 

@@ -3,8 +3,8 @@
 On the few objects shipped in ``p2v/examples/sample`` (views rendered by ``p2v render``,
 with their cameras and voxels): estimate poses with COLMAP, reconstruct one object without
 poses (1 and 3 views), with poses from the shape prior (3 views, no COLMAP) and with COLMAP
-poses, then compare the routes on every example object
-and print the table. Meshes, previews, the table and the plot land in DIR, with an
+poses, then compare the routes on every example object, beside the visual hull of the same
+silhouettes and cameras, and print the table. Meshes, previews, the table and the plot land in DIR, with an
 interactive page beside each (report.html, compare.html: one offline file each).
 """
 
@@ -62,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
                 "calibrated-shape",
                 "calibrated-colmap",
                 "calibrated-colmap-free",
+                "visual-hull-gt",
                 "--out",
                 str(out / "compare"),
             ],
