@@ -130,10 +130,10 @@ class CategoryMeanBaseline:
         under ``iou@0.3`` (the headline key) with the chosen thresholds beside it.
         """
         from p2v.metrics import MetricAccumulator
-        from p2v.synth.categories import SYNSET_NAMES  # the 13 and the held-out categories
+        from p2v.synth.categories import TAXONOMY_NAMES  # the 13, the held-out categories, the shape families
 
         files = _voxel_files(Path(root), subset, self.resolution, split_file, categories, max_objects_per_category)
-        acc = MetricAccumulator(taxonomy_names=SYNSET_NAMES)
+        acc = MetricAccumulator(taxonomy_names=TAXONOMY_NAMES)
         for tax, model_id, p in files:
             if tax not in self.means:
                 continue

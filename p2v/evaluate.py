@@ -78,9 +78,9 @@ def evaluate(model: nn.Module, route, dataset, cfg: EvalConfig, device: torch.de
     device = torch.device(device)
     model = None if model is None else inference_model(model, device, cfg.bf16, cfg.fast)  # None: a route without a network (the visual hull)
     loader = skip_bad_samples(DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers, collate_fn=collate), dataset)
-    from p2v.synth.categories import SYNSET_NAMES  # the 13 and the held-out categories
+    from p2v.synth.categories import TAXONOMY_NAMES  # the 13, the held-out categories, the shape families
 
-    acc = MetricAccumulator(taxonomy_names=SYNSET_NAMES)
+    acc = MetricAccumulator(taxonomy_names=TAXONOMY_NAMES)
     counts = tuple(sorted(set(cfg.view_counts)))
     seconds = 0.0
     n_samples = 0
