@@ -7,8 +7,11 @@ background (FACTS §5):
 1. SIFT extraction with one shared camera (``CameraMode.SINGLE``; SIMPLE_PINHOLE or
    SIMPLE_RADIAL, or fixed known intrinsics) and affine-shape estimation (more repeatable
    features under the large viewpoint changes between views), up to 8k features; the
-   alpha channel of RGBA images, slightly eroded, becomes COLMAP's feature mask so that no
-   keypoint sits on the background or straddles the silhouette. Domain-size pooling is
+   user's own masks (``ColmapOptions.masks_dir``) or else the alpha channel of RGBA images,
+   slightly eroded, become COLMAP's feature mask so that no keypoint sits on the background
+   or straddles the silhouette. COLMAP works on copies of at most ``max_image_size`` pixels a
+   side (phone photos of 48 megapixels are decoded straight at that size); the cameras are
+   scaled back to the images' own size. Domain-size pooling is
    off: on the procedural objects it tripled extraction time and, like guided matching,
    let repetitive textures produce wrong but self-consistent models.
 2. Exhaustive matching (every pair: there are at most a few hundred), ratio test 0.8,
@@ -88,7 +91,14 @@ class ColmapOptions:
         intrinsics: known K ``(3, 3)`` in pixels for images of ``intrinsics_size``
             (width, height); rescaled if the images have another size. Fixed during
             mapping unless ``refine_intrinsics``.
-        use_masks: turn the alpha channel of RGBA images into feature masks.
+        use_masks: turn the alpha channel of RGBA images (or the mask files) into feature masks.
+        masks_dir: a folder of the user's mask files, matched to the images by name
+            (:func:`p2v.data.images.find_mask_file`; any non-zero pixel is object); they
+            replace the alpha channel as feature masks.
+        max_image_size: COLMAP works on copies whose longer side is at most this many
+            pixels (0: the images' own size); the cameras it returns, ``cameras.json`` and
+            ``report["image_size"]`` are for the images' own size, the ``sparse/`` model and
+            ``report["colmap_image_size"]`` for the copies'.
         mask_erode_px: erode the alpha mask by this many pixels (drops silhouette keypoints,
             whose descriptors see the background and do not match across views).
         background: grey level the transparent background is composited onto.
@@ -127,6 +137,8 @@ class ColmapOptions:
     intrinsics_size: tuple[int, int] | None = None
     refine_intrinsics: bool = False
     use_masks: bool = True
+    masks_dir: str | None = None
+    max_image_size: int = 1600
     mask_erode_px: int = 2
     background: int = 128
     enhance_contrast: bool = False
@@ -201,48 +213,60 @@ def collect_images(inputs: Sequence[str | os.PathLike]) -> list[Path]:
     return out
 
 
-def _prepare_images(images: Sequence[Path], work: Path, options: ColmapOptions) -> tuple[list[str], tuple[int, int], bool]:
-    """Copy the images as RGB PNGs into ``work/images`` and their alpha masks into ``work/masks``.
+def _prepare_images(images: Sequence[Path], work: Path, options: ColmapOptions) -> tuple[list[str], tuple[int, int], tuple[int, int], str | None]:
+    """Copy the images as RGB PNGs into ``work/images`` and their masks into ``work/masks``.
 
-    Returns the COLMAP image names (input basenames), the common size and whether masks
-    were written. Raises :class:`P2VError` for unreadable images, duplicate names or mixed
-    sizes (one shared camera needs one size).
+    The copies are decoded at most ``options.max_image_size`` pixels a side (JPEG draft
+    decoding, EXIF orientation applied as everywhere in the project). Masks are the files of
+    ``options.masks_dir`` if given, else the alpha channel of images with transparency.
+
+    Returns the COLMAP image names (input stems + ``.png``), the copies' common size, the
+    images' own size and where the masks came from (``"file"``, ``"alpha"`` or None: none
+    written). Raises :class:`P2VError` for unreadable images or masks, duplicate names or
+    mixed sizes (one shared camera needs one size).
     """
     from PIL import Image
     from scipy import ndimage
 
+    from p2v.data.images import find_mask_file, read_image, read_mask
+
     (work / "images").mkdir(parents=True)
     names: list[str] = []
-    size = None
-    any_mask = False
+    size = original = None
+    source = None
     masks: list[np.ndarray | None] = []
     rgbs: list[np.ndarray] = []
+    max_side = options.max_image_size if options.max_image_size and options.max_image_size > 0 else None
     for path in images:
         try:
-            with Image.open(path) as im:
-                im.load()
-                mode = im.mode
-                arr = np.asarray(im.convert("RGBA") if mode in ("RGBA", "LA", "PA") or "transparency" in im.info else im.convert("RGB"))
-        except (OSError, ValueError) as e:
-            raise P2VError(f"cannot read image ({e})", path) from None
+            im = read_image(path, max_side=max_side)
+        except P2VError as e:
+            reason = str(e)[len(e.path) + 2 :] if e.path and str(e).startswith(e.path) else str(e)
+            raise P2VError(f"cannot read image ({reason})", path) from None
+        arr = im.rgba
         name = Path(path).stem + ".png"
         if name in names:
             raise P2VError(f"two input images are both named {Path(path).stem!r}; rename one", path)
-        h, w = arr.shape[:2]
-        if size is None:
-            size = (w, h)
-        elif size != (w, h):
-            raise P2VError(f"image is {w}×{h} but the first image is {size[0]}×{size[1]}; all views must share one camera and size", path)
-        mask = None
-        if arr.shape[2] == 4:
+        if original is None:
+            size, original = im.size, im.original_size
+        elif original != im.original_size:
+            w, h = im.original_size
+            raise P2VError(f"image is {w}×{h} but the first image is {original[0]}×{original[1]}; all views must share one camera and size", path)
+        alpha = None
+        if options.masks_dir is not None and options.use_masks:
+            alpha = read_mask(find_mask_file(options.masks_dir, path), im.original_size, im.size, Path(path).name, im.orientation) > 127
+            source = "file"
+        elif not (arr[..., 3] > 127).all() and options.use_masks:
             alpha = arr[..., 3] > 127
-            if options.use_masks and not alpha.all():
-                mask = ndimage.binary_erosion(alpha, iterations=options.mask_erode_px) if options.mask_erode_px > 0 else alpha
-                any_mask = True
+            source = "alpha"
+        mask = None
+        if alpha is not None:
+            mask = ndimage.binary_erosion(alpha, iterations=options.mask_erode_px) if options.mask_erode_px > 0 else alpha
+        if (arr[..., 3] < 255).any():
             a = arr[..., 3:4].astype(np.float32) / 255.0
             rgb = (arr[..., :3].astype(np.float32) * a + options.background * (1.0 - a)).round().astype(np.uint8)
         else:
-            rgb = arr
+            rgb = arr[..., :3]
         if options.enhance_contrast:
             rgb = _clahe(rgb)
         rgbs.append(rgb)
@@ -251,14 +275,14 @@ def _prepare_images(images: Sequence[Path], work: Path, options: ColmapOptions) 
     if options.grey == "pca":
         rgbs = _pca_grey(rgbs, masks)
     for name, rgb in zip(names, rgbs):
-        Image.fromarray(rgb).save(work / "images" / name, compress_level=1)  # read once: fast beats small
-    if any_mask:
+        Image.fromarray(np.ascontiguousarray(rgb)).save(work / "images" / name, compress_level=1)  # read once: fast beats small
+    if source is not None:
         (work / "masks").mkdir()
         for name, mask in zip(names, masks):
             m = np.full((size[1], size[0]), 255, np.uint8) if mask is None else (mask * 255).astype(np.uint8)
             # COLMAP looks for <mask_path>/<image name>.png; black pixels get no features.
             Image.fromarray(m).save(work / "masks" / f"{name}.png", compress_level=1)
-    return names, size, any_mask
+    return names, size, original, source
 
 
 def _pca_grey(rgbs: list[np.ndarray], masks: list[np.ndarray | None]) -> list[np.ndarray]:
@@ -290,15 +314,20 @@ def _clahe(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(lab, cv2.COLOR_LAB2RGB)
 
 
-def _known_camera(options: ColmapOptions, size: tuple[int, int]) -> tuple[str, str] | None:
-    """``(model, "params")`` for COLMAP's reader when intrinsics are known, else None."""
+def _known_camera(options: ColmapOptions, size: tuple[int, int], image_size: tuple[int, int] | None = None) -> tuple[str, str] | None:
+    """``(model, "params")`` for COLMAP's reader when intrinsics are known, else None.
+
+    ``size``: the copies COLMAP works on; ``image_size``: the images' own, which the
+    intrinsics are for when ``options.intrinsics_size`` does not say.
+    """
     if options.intrinsics is None:
         return None
     K = np.asarray(options.intrinsics, dtype=np.float64)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise P2VError(f"known intrinsics must be a finite 3×3 K with positive focal lengths, got {K.tolist()}")
-    if options.intrinsics_size is not None and tuple(options.intrinsics_size) != tuple(size):
-        sx, sy = size[0] / options.intrinsics_size[0], size[1] / options.intrinsics_size[1]
+    ref = options.intrinsics_size if options.intrinsics_size is not None else image_size
+    if ref is not None and tuple(ref) != tuple(size):
+        sx, sy = size[0] / ref[0], size[1] / ref[1]
         K = np.diag([sx, sy, 1.0]) @ K
     fx, fy, cx, cy = (float(x) for x in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     if abs(fx - fy) <= 1e-9 * fx:
@@ -410,7 +439,7 @@ class _ViewGraph:
             out[(a, b)] = (len(xa), int((np.sqrt(num / np.maximum(den, 1e-300)) * focal < max_error_px).sum()))
         return out
 
-    def broken_pairs(self, rec, options: "ColmapOptions") -> list[tuple[str, str, int, int]]:
+    def broken_pairs(self, rec, options: ColmapOptions) -> list[tuple[str, str, int, int]]:
         """Well-supported pairs (≥ ``check_pair_min_inliers`` matches) the model mostly fails to explain.
 
         In a right model every such pair is explained at ≥ 0.83 (52 models measured); a
@@ -685,10 +714,11 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
     with tempfile.TemporaryDirectory(prefix="p2v-colmap-") as tmp:
         work = Path(tmp)
         mark = (t0, time.process_time())
-        names, size, has_masks = _prepare_images(images, work, options)
+        names, size, original, mask_source = _prepare_images(images, work, options)
+        has_masks = mask_source is not None
         name_to_path = dict(zip(names, images))
         db_path = work / "database.db"
-        known = _known_camera(options, size)
+        known = _known_camera(options, size, original)
         mark = phase("prepare", *mark)
         _extract_features(db_path, work, names, known, has_masks, size, options)
         mark = phase("extract", *mark)
@@ -703,8 +733,10 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
         n_reg = rec.num_reg_images() if rec is not None else 0
         report: dict[str, Any] = {
             "images": names,
-            "image_size": list(size),
+            "image_size": list(original),
+            "colmap_image_size": list(size),
             "masks": has_masks,
+            "mask_source": mask_source,
             "camera": known[0] if known else options.camera_model,
             "known_intrinsics": known is not None,
             "mapper_trials": trials,
@@ -723,6 +755,8 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
             )
 
         cams, reg_names = cameras_from_reconstruction(rec, dtype=torch.float64)
+        if tuple(size) != tuple(original):
+            cams = cams.resized(*original)  # COLMAP saw downscaled copies: cameras of the images themselves
         order = sorted(range(len(reg_names)), key=lambda i: names.index(reg_names[i]))
         cams = cams[torch.tensor(order, dtype=torch.long)]
         reg_names = [reg_names[i] for i in order]
@@ -737,7 +771,7 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
             mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
             mean_track_length=float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
             camera_params={"model": cam.model.name, "params": [float(x) for x in cam.params], "width": int(cam.width), "height": int(cam.height)},
-            options={k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(options).items()},
+            options={k: (v.tolist() if isinstance(v, np.ndarray) else os.fspath(v) if isinstance(v, os.PathLike) else v) for k, v in asdict(options).items()},
             timings=times,
             cpu_timings=cpu_times,
         )

@@ -25,6 +25,8 @@ def register(subparsers) -> None:
     p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL"], help="model of the shared camera when intrinsics are unknown (default: %(default)s)")
     p.add_argument("--intrinsics", metavar="CAMERAS_JSON", help="known intrinsics: a cameras.json whose first camera's K and size are used (and kept fixed)")
     p.add_argument("--no-masks", action="store_true", help="ignore the alpha channel (extract features everywhere)")
+    p.add_argument("--masks", metavar="DIR", help="the objects' own masks: a folder of mask images matched to the images by name (DIR/a.png for "
+                   "a.jpg or a.png, or DIR/a.jpg.png; any non-zero pixel is object): COLMAP's feature masks, and the silhouettes of --method shape/auto")
     p.add_argument("--reference", metavar="CAMERAS_JSON", help="reference cameras (matched by image name): print and write rotation and centre errors after a Sim(3) alignment")
     p.add_argument("--max-features", type=int, default=None, help="SIFT features per image (default: ColmapOptions', 8192)")
     p.add_argument("--seed", type=int, default=0, help="COLMAP random seed (default: %(default)s)")
@@ -58,7 +60,12 @@ def _run_shape(args: argparse.Namespace, images: list) -> int:
     from p2v.io import write_json
     from p2v.pose_prior import poses_for_images
 
-    cams, names, report = poses_for_images(args.method, images, Path(args.out), model=args.model, mask_mode=args.mask)
+    colmap_options = None
+    if args.masks:
+        from calib.colmap import ColmapOptions
+
+        colmap_options = ColmapOptions(masks_dir=str(args.masks), use_masks=not args.no_masks)
+    cams, names, report = poses_for_images(args.method, images, Path(args.out), model=args.model, mask_mode=args.mask, colmap_options=colmap_options, masks=args.masks)
     out = Path(args.out)
     write_cameras_json(out / "cameras.json", cams, names)
     if args.reference:
@@ -94,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     images = collect_images(args.images)
     if args.method != "colmap":
         return _run_shape(args, images)
-    options = ColmapOptions(camera_model=args.camera_model, use_masks=not args.no_masks, seed=args.seed, verbose=args.verbose or None)
+    options = ColmapOptions(camera_model=args.camera_model, use_masks=not args.no_masks, masks_dir=str(args.masks) if args.masks else None, seed=args.seed, verbose=args.verbose or None)
     if args.max_features is not None:
         if args.max_features < 1:
             raise P2VError(f"--max-features must be at least 1, got {args.max_features}")

@@ -174,7 +174,15 @@ def to_image_cameras(cams: Cameras, info: dict, image_sizes: Sequence[tuple[int,
 
 
 def to_input_cameras(cams: Cameras, info: dict, size: int = 224) -> Cameras:
-    """Cameras of the original images → cameras of the network input views (the crop and resize of ``prepare_views``)."""
+    """Cameras of the original images → cameras of the network input views (the crop and resize of ``prepare_views``).
+
+    Views decoded at a working size (``image_size`` in their info) get the cameras scaled to it first.
+    """
+    sizes = [v.get("image_size") for v in info["views"]]
+    if all(sz is not None for sz in sizes):
+        from p2v.data.folder import match_image_sizes
+
+        cams = match_image_sizes(cams, [tuple(sz) for sz in sizes], [v.get("name", "view") for v in info["views"]], warn=False)
     c = torch.tensor([v["crop"] for v in info["views"]], dtype=cams.K.dtype)
     return cams.cropped(c[:, 0], c[:, 1], c[:, 2], c[:, 3]).resized(size, size)
 
@@ -355,8 +363,13 @@ def reconstruct_with_pose_prior(
     return recon, info, choice.sim, choice.points, shown
 
 
-def poses_for_images(method: str, image_paths: Sequence, out, model: str | None = None, mask_mode: str = "auto", options: ShapePoseOptions | None = None, colmap_options: Any = None):
+def poses_for_images(
+    method: str, image_paths: Sequence, out, model: str | None = None, mask_mode: str = "auto", options: ShapePoseOptions | None = None, colmap_options: Any = None, masks: Any = None
+):
     """``p2v poses --method shape|auto``: cameras of the images ``(len(names),)`` in their own pixels, the grid frame.
+
+    The views are decoded at the working size (:func:`p2v.data.folder.load_views`); ``masks``:
+    a folder of the user's mask files (mask mode ``file``).
 
     Returns:
         ``(cameras, names, report)`` for the views that got a camera; raises
@@ -366,11 +379,13 @@ def poses_for_images(method: str, image_paths: Sequence, out, model: str | None 
 
     from calib.shape_poses import ShapePoseError
     from p2v.checkpoint import load_checkpoint, resolve_model
-    from p2v.data.folder import prepare_views
-    from p2v.data.images import load_image
+    from p2v.data.folder import load_views, match_image_sizes, prepare_views
     from p2v.reconstruct import reconstruct_uncalibrated
 
-    rgba = [load_image(p) for p in image_paths]
+    loaded = load_views(image_paths, masks=masks)
+    rgba = [im.rgba for im in loaded]
+    if masks is not None:
+        mask_mode = "file"
     names = [Path(p).name for p in image_paths]
     views, _, info = prepare_views(rgba, None, mask_mode=mask_mode, names=names)
     net, _ = load_checkpoint(resolve_model(model, "uncalibrated"))
@@ -380,6 +395,7 @@ def poses_for_images(method: str, image_paths: Sequence, out, model: str | None 
         raise ShapePoseError("; ".join(choice.reasons))
     keep = choice.keep
     cams = to_image_cameras(choice.cameras, {"views": [info["views"][i] for i in keep]}, [(rgba[i].shape[1], rgba[i].shape[0]) for i in keep])
+    cams = match_image_sizes(cams, [loaded[i].original_size for i in keep], [names[i] for i in keep], warn=False)
     report = {**choice.report, "method": method, "poses": choice.branch, "pose_reason": "; ".join(choice.reasons), "registered": [names[i] for i in keep], "dropped": [n for i, n in enumerate(names) if i not in keep]}
     return cams, [names[i] for i in keep], report
 

@@ -3,8 +3,9 @@
 This is the route for photos and renders that are not a data set. :func:`prepare_views`
 makes them look like the network's training images:
 
-1. a mask: the alpha channel if the image has transparency; otherwise, if the image border
-   is one uniform colour (product shots, renders on white), everything far from that colour;
+1. a mask: the user's own mask file (``load_views(..., masks=DIR)``, ``mask_mode="file"``);
+   the alpha channel if the image has transparency; otherwise, if the image border is one
+   uniform colour (product shots, renders on white), everything far from that colour;
    optionally GrabCut (``mask_mode="grabcut"``); or no mask (``"none"``);
 2. a square crop around the mask's bounding box with a margin, so that the object's longer
    side fills ``fill`` (default 0.75) of the frame: R2N2 objects span roughly 60–90 % of the
@@ -12,6 +13,12 @@ makes them look like the network's training images:
 3. the uniform test background (240) outside the mask, resize to 224, normalise (as the
    official test preprocessing);
 4. the cameras (if any) cropped and resized the same way.
+
+Photos are decoded at a bounded working size (:func:`load_views`, :data:`~p2v.data.images.WORK_SIDE`
+= 1024 px on the longer side): masks, crops and previews never touch a 48-megapixel array.
+Where the object is so small that its crop has fewer working pixels than the network input,
+that crop alone is decoded again from the file at the resolution it needs. Cameras given for
+the full-size images are scaled to the working size (the scale is known, so without a warning).
 
 ``cameras.json`` (world → camera, docs/conventions.md)::
 
@@ -23,21 +30,24 @@ Entries are matched to images by file name; every image needs exactly one entry.
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
 
 from calib.cameras import Cameras
-from p2v.data.augment import CropBox, Preprocess, preprocess_views
-from p2v.data.images import list_images, load_image
+from p2v.data.augment import CropBox, Preprocess, ViewGeometry, preprocess_masks, preprocess_views
+from p2v.data.images import WORK_SIDE, LoadedImage, find_mask_file, fit_size, list_images, read_image, read_image_region, read_mask
 from p2v.errors import P2VError
 
-MASK_MODES = ("auto", "alpha", "uniform", "grabcut", "none")
+MASK_MODES = ("auto", "alpha", "uniform", "grabcut", "none", "file")
+"""``file``: the alpha channel holds the user's own mask (put there by :func:`load_views`)."""
 DEFAULT_FILL = 0.75
 UNIFORM_MAX_SPREAD = 20.0
 """Border pixels within this colour distance (90th percentile, 0–255 RGB) count as uniform."""
@@ -76,9 +86,12 @@ def read_cameras_json(path: str | os.PathLike, image_names: Sequence[str]) -> Ca
     return cams[[by_name[n] for n in names]]
 
 
-def match_image_sizes(cams: Cameras, sizes: Sequence[tuple[int, int]], names: Sequence[str], path: str | os.PathLike | None = None) -> Cameras:
+def match_image_sizes(
+    cams: Cameras, sizes: Sequence[tuple[int, int]], names: Sequence[str], path: str | os.PathLike | None = None, warn: bool = True
+) -> Cameras:
     """Cameras for images of the given ``(width, height)``: K rescaled where an image was
-    resized proportionally (e.g. downscaled on load); P2VError where the aspect differs."""
+    resized proportionally (e.g. downscaled on load); P2VError where the aspect differs.
+    ``warn=False``: the resize is known (the working size), say nothing."""
     K = cams.K.clone()
     size = cams.size.clone()
     for i, ((w, h), n) in enumerate(zip(sizes, names)):
@@ -86,12 +99,13 @@ def match_image_sizes(cams: Cameras, sizes: Sequence[tuple[int, int]], names: Se
         if (cw, ch) == (w, h):
             continue
         sx, sy = w / cw, h / ch
-        if abs(sx / sy - 1) > 0.01:
+        if abs(sx / sy - 1) > max(0.01, 1.0 / min(w, h)):  # a rounded side is off by half a pixel
             raise P2VError(f"camera for {Path(n).name} is for a {cw:g}x{ch:g} image, but the image is {w}x{h}", path)
         K[i, 0] *= sx
         K[i, 1] *= sy
         size[i] = torch.tensor([w, h], dtype=size.dtype)
-        warnings.warn(f"{Path(n).name}: camera rescaled from {cw:g}x{ch:g} to the image's {w}x{h}", stacklevel=2)
+        if warn and (w, h) != fit_size((round(cw), round(ch)), WORK_SIDE):  # not the working size p2v decodes at
+            warnings.warn(f"{Path(n).name}: camera rescaled from {cw:g}x{ch:g} to the image's {w}x{h}", stacklevel=2)
     return Cameras(K, cams.R, cams.t, size)
 
 
@@ -174,6 +188,10 @@ def compute_alpha(rgba: np.ndarray, mode: str = "auto", name: str = "view") -> t
         raise P2VError(f"mask mode must be one of {', '.join(MASK_MODES)}, got {mode!r}")
     rgb = rgba[..., :3]
     info: dict[str, Any] = {"mask_mode": mode}
+    if mode == "file":
+        if not (rgba[..., 3] >= 128).any():
+            raise P2VError("mask mode 'file' but the view's mask is empty", name)
+        return rgba[..., 3].copy(), info
     if mode in ("auto", "alpha"):
         if has_transparency(rgba):
             info["mask_mode"] = "alpha"
@@ -216,32 +234,105 @@ def object_crop(alpha: np.ndarray, fill: float = DEFAULT_FILL) -> tuple[CropBox,
     return CropBox.square_around(x0, y0, x1, y1, fill), {"bbox": [x0, y0, x1, y1], "touches_border": touches}
 
 
+def load_views(
+    paths: Sequence[str | os.PathLike], max_side: int | None = WORK_SIDE, masks: str | os.PathLike | None = None
+) -> list[LoadedImage]:
+    """Decode image files one at a time at the working size, with the user's masks if given.
+
+    Args:
+        paths: image files (:func:`p2v.data.images.list_images` expands folders).
+        max_side: the longest side of the decoded views (None: full size, as
+            :func:`~p2v.data.images.load_image`).
+        masks: a folder of mask files (:func:`~p2v.data.images.find_mask_file`: ``photo.jpg.png``,
+            ``photo.png`` or ``photo_mask.png``; any non-zero pixel is object). Each mask,
+            area-averaged to its view's working size, replaces the view's alpha channel, and
+            ``mask_mode="file"`` uses it.
+
+    Returns:
+        :class:`~p2v.data.images.LoadedImage` per path, ``rgba (h, w, 4)``.
+
+    Raises:
+        P2VError: an unreadable image; a missing, empty or unreadable mask, or one whose size
+        has another aspect ratio than its image's.
+    """
+    files = [find_mask_file(masks, p) for p in paths] if masks is not None else [None] * len(paths)
+    out = []
+    for p, m in zip(paths, files):
+        im = read_image(p, max_side=max_side)
+        if m is not None:
+            im.rgba[..., 3] = read_mask(m, im.original_size, im.size, Path(p).name, im.orientation)
+            im.mask_file = m
+        out.append(im)
+    return out
+
+
+def _finer_view(image: LoadedImage, alpha: np.ndarray, box: CropBox, size: int) -> tuple[np.ndarray, CropBox] | None:
+    """The crop ``box`` of the working image re-decoded from the file with ≥ ``size`` pixels a side.
+
+    Returns ``(view (k·H_box, k·W_box, 4), the box within it)`` for an integer ``k ≥ 2`` that
+    the file's resolution allows, or None where the working image already has enough pixels.
+    The mask is the working one, upsampled: it keeps the pixels of the masks and cameras that
+    the rest of the pipeline uses for this view (the crop covers exactly the same region).
+    """
+    if image.path is None or box.width >= size:
+        return None
+    sx, sy = image.scale
+    k = min(math.ceil(size / box.width), math.floor(1 / max(sx, sy)))
+    if k < 2:
+        return None
+    w, h = image.size
+    x0, y0 = max(box.left, 0), max(box.top, 0)
+    x1, y1 = min(box.left + box.width, w), min(box.top + box.height, h)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    region = (x0 / sx, y0 / sy, min(x1 / sx, image.original_size[0]), min(y1 / sy, image.original_size[1]))
+    part = read_image_region(image, region, ((x1 - x0) * k, (y1 - y0) * k))
+    part[..., 3] = cv2.resize(alpha[y0:y1, x0:x1], (part.shape[1], part.shape[0]), interpolation=cv2.INTER_LINEAR)
+    view = np.zeros((box.height * k, box.width * k, 4), np.uint8)
+    oy, ox = (y0 - box.top) * k, (x0 - box.left) * k
+    view[oy : oy + part.shape[0], ox : ox + part.shape[1]] = part
+    return view, CropBox(0, 0, box.width * k, box.height * k)
+
+
 def prepare_views(
-    rgba_list: Sequence[np.ndarray],
+    rgba_list: Sequence[np.ndarray | LoadedImage],
     cameras: Cameras | None = None,
     mask_mode: str = "auto",
     fill: float = DEFAULT_FILL,
     size: int = 224,
     background: int = 240,
     names: Sequence[str] | None = None,
-) -> tuple[torch.Tensor, Cameras | None, dict[str, Any]]:
+    return_masks: bool = False,
+) -> tuple[torch.Tensor, Cameras | None, dict[str, Any]] | tuple[torch.Tensor, Cameras | None, dict[str, Any], torch.Tensor]:
     """Turn user views (RGBA uint8 ``(H_i, W_i, 4)``, sizes may differ) into network input.
 
+    Views may be arrays or :class:`~p2v.data.images.LoadedImage` (from :func:`load_views`):
+    then ``cameras`` are for the original images' sizes (scaled to the working size here), and
+    the crop of an object too small for the working size is re-decoded finer from the file.
+
     Returns:
-        ``(images (V, 3, size, size) float32, cameras of those images or None, info)``;
-        ``info["views"]`` holds per view the mask mode used, the object bbox, the crop box
-        and notes (e.g. the object touches the image border and may be cut off).
+        ``(images (V, 3, size, size) float32, cameras of those images or None, info)``, and
+        with ``return_masks`` also ``masks (V, 1, size, size)`` float32 in [0, 1]: the
+        silhouettes through the same crop and resize (the calibrated route's mask input).
+        ``info["views"]`` holds per view the mask mode used (``file``, ``alpha``,
+        ``uniform``, ``grabcut`` or ``none``), the object bbox, the crop box (working
+        pixels), the working and original image sizes and notes (e.g. the object touches
+        the image border and may be cut off).
     """
     if not len(rgba_list):
         raise P2VError("no views given")
     if not 0 < fill <= 1:
         raise P2VError(f"fill must be in (0, 1], got {fill}")
-    names = list(names) if names is not None else [f"view {i}" for i in range(len(rgba_list))]
+    if names is None:
+        names = [str(v.path) if isinstance(v, LoadedImage) and v.path is not None else f"view {i}" for i, v in enumerate(rgba_list)]
+    names = list(names)
     if cameras is not None and len(cameras) != len(rgba_list):
         raise P2VError(f"{len(cameras)} cameras for {len(rgba_list)} views")
     cfg = Preprocess(train=False, crop_fraction=None, size=size, test_background=(background,) * 3)
-    images, boxes, infos = [], [], []
-    for i, rgba in enumerate(rgba_list):
+    images, boxes, infos, masks = [], [], [], []
+    for i, item in enumerate(rgba_list):
+        loaded = item if isinstance(item, LoadedImage) else None
+        rgba = item.rgba if loaded is not None else item
         if rgba.ndim != 3 or rgba.shape[2] != 4 or rgba.dtype != np.uint8:
             raise ValueError(f"views must be (H, W, 4) uint8 RGBA, got {rgba.shape} {rgba.dtype}")
         alpha, info = compute_alpha(rgba, mask_mode, names[i])
@@ -251,18 +342,36 @@ def prepare_views(
             info["note"] = "the object touches the image border and may be cut off"
         view = rgba.copy()
         view[..., 3] = alpha
-        x, _ = preprocess_views(view[None], cfg, box=box)
+        finer = _finer_view(loaded, alpha, box, size) if loaded is not None else None
+        if finer is not None:
+            x, _ = preprocess_views(finer[0][None], cfg, box=finer[1])
+            info["crop_decoded_at"] = [finer[1].width, finer[1].height]
+        else:
+            x, _ = preprocess_views(view[None], cfg, box=box)
         images.append(x)
+        if return_masks:
+            masks.append(preprocess_masks(view[None], ViewGeometry(box.as_tensor()[None], (size, size), torch.zeros(1, dtype=torch.bool))))
         boxes.append(box.as_tensor())
-        info.update(name=names[i], crop=[box.left, box.top, box.width, box.height], object_fraction=_fraction(alpha, box))
+        info.update(name=names[i], crop=[box.left, box.top, box.width, box.height], object_fraction=_fraction(alpha, box), image_size=[rgba.shape[1], rgba.shape[0]])
+        if loaded is not None:
+            info["original_size"] = list(loaded.original_size)
+            if loaded.mask_file is not None:
+                info["mask_file"] = str(loaded.mask_file)
         infos.append(info)
     out_cams = None
     if cameras is not None:
         c = torch.stack(boxes).to(cameras.K.dtype)
-        sizes = [(r.shape[1], r.shape[0]) for r in rgba_list]
-        cams = match_image_sizes(cameras, sizes, names)
+        sizes = [(int(r.shape[1]), int(r.shape[0])) for r in rgba_list]
+        if all(isinstance(r, LoadedImage) for r in rgba_list):
+            cams = match_image_sizes(cameras, [r.original_size for r in rgba_list], names)
+            cams = match_image_sizes(cams, sizes, names, warn=False)
+        else:
+            cams = match_image_sizes(cameras, sizes, names)
         out_cams = cams.cropped(c[:, 0], c[:, 1], c[:, 2], c[:, 3]).resized(size, size)
-    return torch.cat(images), out_cams, {"views": infos, "size": size, "fill": fill, "background": background}
+    info_all = {"views": infos, "size": size, "fill": fill, "background": background}
+    if return_masks:
+        return torch.cat(images), out_cams, info_all, torch.cat(masks)
+    return torch.cat(images), out_cams, info_all
 
 
 def _fraction(alpha: np.ndarray, box: CropBox) -> float:
@@ -276,17 +385,27 @@ def _fraction(alpha: np.ndarray, box: CropBox) -> float:
 class ImageFolderSource:
     """Images of one object: files and/or folders, with cameras from ``cameras_file``
     (default: ``cameras.json`` in the one folder given, if present; ``use_cameras=False``
-    ignores it).
+    ignores it). ``max_side`` decodes at that working size, ``masks`` reads the user's mask
+    files from that folder (:func:`load_views`).
     """
 
-    def __init__(self, paths: str | os.PathLike | Iterable[str | os.PathLike], cameras_file: str | os.PathLike | None = None, use_cameras: bool = True):
+    def __init__(
+        self,
+        paths: str | os.PathLike | Iterable[str | os.PathLike],
+        cameras_file: str | os.PathLike | None = None,
+        use_cameras: bool = True,
+        max_side: int | None = None,
+        masks: str | os.PathLike | None = None,
+    ):
         items = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
         self.paths = list_images(items)
         if cameras_file is None and use_cameras and len(items) == 1 and Path(items[0]).is_dir():
             auto = Path(items[0]) / "cameras.json"
             cameras_file = auto if auto.is_file() else None
         self.cameras_file = Path(cameras_file) if (cameras_file is not None and use_cameras) else None
-        self._views: list[np.ndarray] | None = None
+        self.max_side = max_side
+        self.masks = masks
+        self._loaded: list[LoadedImage] | None = None
 
     @property
     def names(self) -> list[str]:
@@ -295,21 +414,30 @@ class ImageFolderSource:
     def __len__(self) -> int:
         return len(self.paths)
 
+    def loaded(self) -> list[LoadedImage]:
+        """The decoded views with their original sizes (:func:`load_views`)."""
+        if self._loaded is None:
+            self._loaded = load_views(self.paths, self.max_side, self.masks)
+        return self._loaded
+
     def views(self) -> list[np.ndarray]:
         """The decoded RGBA uint8 views ``(H_i, W_i, 4)`` (EXIF orientation applied)."""
-        if self._views is None:
-            self._views = [load_image(p) for p in self.paths]
-        return self._views
+        return [im.rgba for im in self.loaded()]
 
     def cameras(self) -> Cameras | None:
         """The cameras at the decoded images' sizes, or None without a cameras file."""
         if self.cameras_file is None:
             return None
         cams = read_cameras_json(self.cameras_file, self.names)
-        sizes = [(v.shape[1], v.shape[0]) for v in self.views()]
-        return match_image_sizes(cams, sizes, self.names, self.cameras_file)
+        loaded = self.loaded()
+        if self.max_side is not None:
+            cams = match_image_sizes(cams, [im.original_size for im in loaded], self.names, self.cameras_file)
+            return match_image_sizes(cams, [im.size for im in loaded], self.names, self.cameras_file, warn=False)
+        return match_image_sizes(cams, [im.size for im in loaded], self.names, self.cameras_file)
 
     def prepare(self, mask_mode: str = "auto", fill: float = DEFAULT_FILL, size: int = 224, background: int = 240) -> tuple[torch.Tensor, Cameras | None, dict[str, Any]]:
         """:func:`prepare_views` on this source's views and cameras."""
         cams = self.cameras()
+        if self.masks is not None and mask_mode == "auto":
+            mask_mode = "file"
         return prepare_views(self.views(), cams, mask_mode, fill, size, background, names=[str(p) for p in self.paths])
