@@ -176,6 +176,31 @@ def test_compare_visual_hull_rows_and_per_row_timings(checkpoints, tmp_path, mon
     assert "visual-hull-gt" in page and "s/object (reconstruction)" in page
 
 
+def test_compare_gives_masks_and_prior_to_a_model_that_takes_them(checkpoints, tmp_path, monkeypatch):
+    """A calibrated model with silhouette/hull/prior inputs gets the views' masks (B, V, 1, 224, 224) and the
+    uncalibrated row's prediction as ``prior`` (B, R, R, R) from p2v compare."""
+    import torch
+
+    from lsm_fusion import LSMConfig, LSMFusionNet
+    from p2v import compare as cmp
+    from p2v.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = LSMConfig(encoder="resnet", fusion="mctx", grid_channels=8, unet3d_channels=(8, 16, 32), silhouette_input=True, hull_input=True, prior_input=True)
+    save_checkpoint(tmp_path / "lsm", LSMFusionNet(cfg), {"route": "calibrated", "model_config": cfg.to_dict()})
+    seen = []
+    forward = LSMFusionNet.forward
+
+    def spy(self, *args, masks=None, prior=None, **kwargs):
+        seen.append((tuple(masks.shape), tuple(prior.shape), float(masks.min()), float(masks.max())))
+        return forward(self, *args, masks=masks, prior=prior, **kwargs)
+
+    monkeypatch.setattr(LSMFusionNet, "forward", spy)
+    run = cmp.CompareConfig(data=str(EXAMPLE), out=str(tmp_path), views=(2,), routes=("calibrated-gt",), categories=["02958343"], fscore=False,
+                            uncalibrated_model=str(checkpoints["uncalibrated"]), calibrated_model=str(tmp_path / "lsm"))
+    res = cmp.compare(run, progress=False)["routes"]["calibrated-gt"]["2"]
+    assert seen == [((1, 2, 1, 224, 224), (1, 32, 32, 32), 0.0, 1.0)] and 0.0 <= res["iou"] <= 1.0
+
 def test_compare_registry_a_new_row_is_one_entry(checkpoints, tmp_path, monkeypatch):
     """A row is a (pose source, method) entry of p2v.compare.ENTRIES: one entry adds it to compare()."""
     from p2v import compare as cmp
