@@ -454,10 +454,10 @@ def compare(cfg: CompareConfig, progress: bool = True, predictions=None) -> dict
     from p2v.data.r2n2 import collate
 
     rows, views = _check(cfg)
-    ds, setting_args = _setup(cfg, rows)
+    ds, uncal, cal = _setup(cfg, rows)
     stats = RowStats(cfg, predictions)
     with torch.inference_mode(), tempfile.TemporaryDirectory(prefix="p2v-compare-") as tmp:
-        setting = Setting(cfg, *setting_args, tmp=Path(tmp), crop=pre_crop(ds.preprocess))
+        setting = Setting(cfg, uncal, cal, Path(tmp), pre_crop(ds.preprocess))
         for idx in tqdm(range(len(ds)), desc="comparing", disable=not progress):
             obj = ObjectViews(setting, collate([ds[idx]]), idx)
             for name, row in rows.items():
@@ -478,7 +478,7 @@ def _check(cfg: CompareConfig) -> tuple[dict[str, Row], tuple[int, ...]]:
 
 
 def _setup(cfg: CompareConfig, rows: dict[str, Row]):
-    """The data set and the models the rows need: ``(dataset, (uncalibrated, calibrated or None))``."""
+    """The data set and the models the rows need: ``(dataset, uncalibrated, calibrated or None)``."""
     from p2v.checkpoint import load_checkpoint, resolve_model
     from p2v.data.augment import Preprocess
     from p2v.data.r2n2 import R2N2Dataset
@@ -493,7 +493,7 @@ def _setup(cfg: CompareConfig, rows: dict[str, Row]):
     ds = R2N2Dataset(cfg.data, split=cfg.subset, n_views=views, resolution=meta["model_config"]["resolution"], split_file=cfg.split_file, categories=cfg.categories, preprocess=Preprocess(train=False), random_views=False, max_objects_per_category=cfg.max_objects_per_category)
     if len(ds) == 0:
         raise P2VError(f"the {cfg.subset} split is empty", cfg.data)
-    return ds, (uncal, cal)
+    return ds, uncal, cal
 
 
 class RowStats:
