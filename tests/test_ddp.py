@@ -203,6 +203,42 @@ def test_a_sample_is_the_same_whichever_process_loads_it(ddp_root):
     assert not torch.equal(first["images"], other_epoch["images"])
 
 
+def test_torchrun_cli_trains_pix2vox_f_without_stride_warnings(ddp_root, tmp_path):
+    """The README's command (``torchrun ... -m p2v.cli train``, Pix2Vox++/F, stage 1, float32,
+    channels-last): no "Grad strides do not match bucket view strides" from DDP (the ResNet's
+    1×1 downsample convolution, whose weight is contiguous and channels-last at once)."""
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "p2v.cli", "train"]
+    cmd += ["--data", str(ddp_root), "--out", str(tmp_path / "run"), "--variant", "F", "--batch-size", "2", "--workers", "0"]
+    cmd += ["--stage1-epochs", "1", "--stage2-epochs", "0", "--steps-per-epoch", "1"]
+    proc = subprocess.run(cmd, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "best validation IoU" in proc.stdout
+    assert "Grad strides do not match" not in proc.stderr, proc.stderr[-3000:]
+    assert json.loads((tmp_path / "run" / "last.json").read_text())["global_epoch"] == 0
+
+
+def test_parameters_take_the_strides_of_their_gradients():
+    """A channels-last 1×1 convolution (float32: oneDNN's backward gives channels-last strides)
+    and a 3×3 one: after match_gradient_layout the 1×1 weight has its gradient's strides, the
+    3×3 weight (unambiguous) and the values are unchanged."""
+    from torch import nn
+
+    from p2v.train import to_channels_last
+    from p2v.train.distributed import match_gradient_layout
+
+    torch.manual_seed(0)
+    model = to_channels_last(nn.Sequential(nn.Conv2d(3, 8, 3, padding=1), nn.ReLU(), nn.Conv2d(8, 16, 1, stride=2, bias=False)))
+    before = [p.detach().clone() for p in model.parameters()]
+    strides_3x3 = model[0].weight.stride()
+    match_gradient_layout(model)
+    assert model[0].weight.stride() == strides_3x3
+    assert all(torch.equal(a, b) for a, b in zip(before, model.parameters()))
+    x = torch.randn(2, 3, 8, 8).contiguous(memory_format=torch.channels_last)
+    model(x).sum().backward()
+    for p in model.parameters():
+        assert p.grad.stride() == p.stride()
+
+
 def test_torchrun_cli_refuses_a_global_batch_the_ranks_cannot_share(ddp_root, tmp_path):
     """``torchrun -m p2v.cli train``: a global batch that is not a multiple of the ranks is
     refused with one line on each rank, before any training."""

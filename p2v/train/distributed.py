@@ -24,7 +24,7 @@ class Ranks:
 
     rank: int = 0
     world: int = 1
-    comm_device: torch.device = torch.device("cpu")
+    comm_device: torch.device = torch.device("cpu")  # noqa: RUF009 (torch.device is immutable)
 
     @property
     def distributed(self) -> bool:
@@ -192,3 +192,81 @@ def _to_global_batchnorm(module: nn.Module) -> nn.Module:
     for name, child in module.named_children():
         out.add_module(name, _to_global_batchnorm(child))
     return out
+
+
+_CONVS = (nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)
+_CHANNELS_LAST = {4: torch.channels_last, 5: torch.channels_last_3d}
+
+
+def _runs_channels_last(model: nn.Module, dim: int) -> bool:
+    """Whether ``model``'s ``dim``-D convolution weights are channels-last (and so its activations)."""
+    fmt = _CHANNELS_LAST.get(dim)
+    if fmt is None:
+        return False
+    for m in model.modules():
+        w = getattr(m, "weight", None)
+        if isinstance(m, _CONVS) and w is not None and w.dim() == dim and not w.is_contiguous() and w.is_contiguous(memory_format=fmt):
+            return True
+    return False
+
+
+def match_gradient_layout(model: nn.Module, device_type: str = "cpu", autocast_dtype: torch.dtype | None = None) -> int:
+    """Give each trainable convolution parameter the strides its gradient will have; in place.
+
+    A weight with a size-1 dimension (a 1×1 convolution, one input channel) is at once
+    contiguous and channels-last, and which strides it carries is an accident of how it was
+    made, while the convolution's backward picks its own (oneDNN's float32 backward of a 1×1
+    convolution gives channels-last strides, its bf16 backward contiguous ones). Autograd
+    accepts either, but DDP's buckets copy the view layout of the parameter, and a gradient
+    with other strides is copied into its bucket view on every step (and warned about: "Grad
+    strides do not match bucket view strides"). Each such convolution runs once on a tiny
+    input laid out like the model's activations (under ``autocast_dtype`` autocast when
+    given, as the training step), and the parameter is re-strided to the gradient's strides;
+    its values do not change. Call it before wrapping the model in DDP. Returns how many
+    parameters were re-strided.
+    """
+    import copy
+
+    changed = 0
+    for m in list(model.modules()):
+        if not isinstance(m, _CONVS) or m.weight is None or not m.weight.requires_grad or 1 not in m.weight.shape:
+            continue
+        w = m.weight
+        transposed = isinstance(m, (nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d))
+        if transposed:
+            sizes = [2] * (w.dim() - 2)
+        else:
+            sizes = [d * (k - 1) + 1 + s for k, d, s in zip(m.kernel_size, m.dilation, m.stride)]
+        x = torch.randn(2, m.in_channels, *sizes, dtype=w.dtype, device=w.device)
+        if _runs_channels_last(model, w.dim()):
+            x = x.contiguous(memory_format=_CHANNELS_LAST[w.dim()])
+        probe = copy.deepcopy(m).train()
+        with torch.enable_grad():
+            with torch.autocast(device_type, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None):
+                y = probe(x)
+            y.float().sum().backward()
+        for name in ("weight", "bias"):
+            p, g = getattr(m, name), getattr(probe, name).grad if getattr(probe, name) is not None else None
+            if p is None or g is None or not p.requires_grad or g.stride() == p.stride():
+                continue
+            p.data = torch.empty_strided(p.shape, g.stride(), dtype=p.dtype, device=p.device).copy_(p.data)
+            changed += 1
+    return changed
+
+
+def wrap_ddp(model: nn.Module, device: torch.device, find_unused_parameters: bool, autocast_dtype: torch.dtype | None = None) -> nn.Module:
+    """``model`` in DistributedDataParallel, its gradients as the buckets' views.
+
+    :func:`match_gradient_layout` first, so that every gradient lands in its bucket view as it
+    is (no per-step layout copies, no stride warnings). ``autocast_dtype``: the autocast
+    dtype of the training step (None: none).
+    """
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    match_gradient_layout(model, device.type, autocast_dtype)
+    return DDP(
+        model,
+        device_ids=[device.index] if device.type == "cuda" else None,
+        find_unused_parameters=find_unused_parameters,
+        gradient_as_bucket_view=True,
+    )
