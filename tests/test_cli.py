@@ -201,6 +201,7 @@ def test_compare_gives_masks_and_prior_to_a_model_that_takes_them(checkpoints, t
     res = cmp.compare(run, progress=False)["routes"]["calibrated-gt"]["2"]
     assert seen == [((1, 2, 1, 224, 224), (1, 32, 32, 32), 0.0, 1.0)] and 0.0 <= res["iou"] <= 1.0
 
+
 def test_compare_registry_a_new_row_is_one_entry(checkpoints, tmp_path, monkeypatch):
     """A row is a (pose source, method) entry of p2v.compare.ENTRIES: one entry adds it to compare()."""
     from p2v import compare as cmp
@@ -219,6 +220,7 @@ def test_compare_registry_a_new_row_is_one_entry(checkpoints, tmp_path, monkeypa
     assert res["visual-hull-first-view"]["4"]["pose_seconds_per_object"] == 0.5
     with pytest.raises(cmp.P2VError, match="unknown route"):
         cmp.compare(cmp.CompareConfig(data=str(EXAMPLE), out=str(tmp_path), routes=("visual-hull-nothing",)), progress=False)
+
 
 def test_many_views_are_chunked_and_fused_exactly():
     """200 views go through encoder/decoder at most `chunk` at a time (bounded memory) and the
