@@ -309,6 +309,7 @@ def test_compare_table_reports_pose_and_reconstruction_seconds():
     assert "<td>calibrated-shape</td><td>4</td><td>0.7000</td><td>–</td><td>1</td><td>0</td><td>–</td><td>3.50</td><td>1.250</td>" in page
     assert "<td>visual-hull-gt</td><td>4</td><td>0.6000</td><td>–</td><td>1</td><td>0</td><td>–</td><td>–</td><td>0.012</td>" in page
 
+
 def test_pages_render_in_chromium_without_requests(pages, browser):
     for name, path in pages.items():
         status = browser.open(path)
