@@ -225,11 +225,15 @@ ASSESS_SIZE = 112
 def projected_silhouettes(occupancy: np.ndarray | torch.Tensor, placement: GridPlacement, cameras, size: int = ASSESS_SIZE) -> torch.Tensor:
     """Silhouettes ``(V, size, size)`` {0, 1} of the occupied voxels seen by ``cameras`` ``(V,)``.
 
-    The boundary voxels (an empty 6-neighbour) are sampled on a sub-voxel lattice (3³ points
-    a voxel at 32³, 2³ at 64³, one at 128³: under a pixel apart at ``size``), projected with
+    The boundary voxels (an empty 6-neighbour) are sampled on a sub-voxel lattice (2³ points
+    a voxel at 32³, one from 64³ on), projected with
     :func:`calib.cameras.project_points` into images resized from ``cameras.size`` to
     ``size²``, splatted to their pixels and closed (3×3), which fills the gaps between splats
-    without moving the outline.
+    without moving the outline. Grids of 32³ and coarser follow the "touch" rule
+    (docs/conventions.md: up to half a voxel beyond the surface), so their points are moved
+    half a voxel inwards and span the middle quarter of a voxel: the ground-truth voxels of the
+    bundled sample then match their renders' alpha at IoU 0.88–0.95 (0.66–0.79 for whole
+    voxel cubes).
     """
     import torch.nn.functional as F
 
@@ -239,11 +243,12 @@ def projected_silhouettes(occupancy: np.ndarray | torch.Tensor, placement: GridP
     occ = torch.as_tensor(np.asarray(occupancy)).bool()
     v = len(cameras)
     out = torch.zeros(v, size, size)
-    centres = boundary_points(occ, placement)  # (N, 3)
+    touch = occ.shape[0] <= 32
+    centres = boundary_points(occ, placement, shrink=0.5 if touch else 0.0)  # (N, 3)
     if not len(centres):
         return out
-    n = max(1, -(-96 // occ.shape[0]))  # ceil(96 / R)
-    step = (torch.arange(n, dtype=torch.float32) + 0.5) / n - 0.5
+    n = max(1, -(-64 // occ.shape[0]))  # ceil(64 / R)
+    step = ((torch.arange(n, dtype=torch.float32) + 0.5) / n - 0.5) * (0.5 if touch else 1.0)
     offsets = torch.stack(torch.meshgrid(step, step, step, indexing="ij"), -1).reshape(-1, 3) * placement.voxel_size
     points = (centres[:, None, :] + offsets[None]).reshape(-1, 3)
     cams = cameras.resized(size, size).to(torch.float32)
@@ -323,7 +328,8 @@ def assess_reconstruction(
                 except ShapePoseError as e:
                     warnings.append(f"the views could not be compared with the reconstruction ({e})")
         else:
-            agreement = [float(x) for x in silhouette_agreement(occ, placement, masks, cameras)]
+            ious = silhouette_agreement(occ, placement, masks, cameras)
+            agreement = [None if v.get("mask_mode") == "none" else float(x) for v, x in zip(views, ious)]
     rows = []
     for i, v in enumerate(views):
         label = f"view {i + 1} ({v.get('name', '?')})"

@@ -232,6 +232,36 @@ def _threshold_slider(threshold: float, label: str = "voxels at p ≥") -> str:
 # --------------------------------------------------------------------------- report.html
 
 
+def _self_assessment_html(report: Mapping[str, Any]) -> str:
+    """The warnings of ``report`` and the per-view table of its ``self_assessment`` (masks, silhouette agreement)."""
+    out = ""
+    warnings = [w for w in report.get("warnings") or [] if isinstance(w, str)]
+    if warnings:
+        items = "".join(f"<li>{_esc(w)}</li>" for w in warnings)
+        out += f"<div class=\"why fallback\" id=\"warnings\"><b>Warnings:</b><ul style=\"margin: 4px 0\">{items}</ul></div>\n"
+    sa = report.get("self_assessment")
+    if not isinstance(sa, Mapping):
+        return out
+    if "skipped" in sa:
+        return out + f"<p class=\"muted\">Self-assessment skipped: {_esc(sa['skipped'])}</p>\n"
+    threshold = sa.get("agreement_threshold")
+    rows = []
+    for v in sa.get("views") or []:
+        frac, ag = v.get("mask_area_fraction"), v.get("agreement")
+        verdict = "–" if v.get("explained") is None else ("yes" if v["explained"] else "<b style=\"color: #d62728\">no</b>")
+        rows.append(
+            f"<tr><td>{_esc(v.get('view'))}: {_esc(v.get('name'))}</td><td>{_esc(v.get('mask_mode'))}</td>"
+            f"<td>{'–' if frac is None else f'{100 * frac:.0f} %'}</td><td>{'yes' if v.get('touches_border') else 'no'}</td>"
+            f"<td>{'–' if ag is None else f'{ag:.2f}'}</td><td>{verdict}</td></tr>"
+        )
+    head = "<tr><th>view</th><th>mask made by</th><th>mask / image</th><th>touches border</th><th>silhouette agreement</th><th>explained</th></tr>"
+    why = (
+        f"Silhouette agreement: the IoU of each view's mask with the reconstruction projected through {_esc(sa.get('pose', 'its camera'))}; "
+        + (f"below {threshold:.2f} the reconstruction does not explain the view." if isinstance(threshold, (int, float)) else "")
+    )
+    return out + f"<h2>Self-assessment</h2>\n<p class=\"muted\">{why}</p>\n<table class=\"grid\" id=\"self-assessment\">{head}{''.join(rows)}</table>\n"
+
+
 def build_report_html(
     report: Mapping[str, Any],
     images: Sequence[np.ndarray],
@@ -334,7 +364,7 @@ def build_report_html(
     more = f" (first {len(shown)} of {n_in})" if n_in > len(shown) else ""
     title = f"p2v reconstruct: {route} route, {n_in} view(s)"
     body = (
-        f"<h1>{_esc(title)}</h1>\n{why}\n<table class=\"facts\">{fact_rows}</table>\n"
+        f"<h1>{_esc(title)}</h1>\n{why}\n<table class=\"facts\">{fact_rows}</table>\n{_self_assessment_html(report)}"
         f"<div class=\"controls\">{' '.join(toggles)}</div>\n"
         "<div class=\"view\" id=\"v-main\" style=\"height: 560px\"></div>\n"
         f"<h2>Input views{more}</h2>\n<div class=\"inputs\">{figs}</div>\n"
