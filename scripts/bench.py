@@ -19,7 +19,12 @@ the fast (and compiled) path with fp32. The eval guard does the same through
 ``p2v.evaluate.evaluate`` for both routes (bundled Pix2Vox++/F and LSM-Ctx-Fusion, or
 ``--model`` / ``--lsm-model``): the numbers ``p2v eval`` prints, fp32 against its default.
 
-    python scripts/bench.py --data data/r2n2 --out bench.json [--compile]
+``--ablate`` (F32) times the parts of the fast path (encoder, decoder, fusion) and the fast
+path with each of this CPU's choices (:mod:`p2v.cpu`) undone in turn, interleaved: the
+measurements the decision table rests on. The JSON records the CPU model, ISA and kind.
+
+    python scripts/bench.py --data data/r2n2 [--compile]          # docs/results/bench_inference_<kind>.json
+    python scripts/bench.py --configs F32 LSM32 --views 1 2 4 8 --ablate   # a few minutes
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from benchlib import CLOCKS, load, set_threads_and_clock
+from benchlib import CLOCKS, load, machine, set_threads_and_clock
 from torch import Tensor, nn
 
 LARGE = ("A32", "F128")
@@ -76,7 +81,7 @@ def time_interleaved(fns: dict[str, Callable[[], Any]], repeats: int, warmup: in
 
 def naive_forward(model: nn.Module, images: Tensor) -> Tensor:
     """Pix2Vox++ the official code's way: a Python loop over views through encoder and decoder."""
-    b, v = images.shape[:2]
+    v = images.shape[1]
     coarse, context = [], []
     for i in range(v):
         c, ctx = model.encode_decode(images[:, i])
@@ -94,7 +99,7 @@ def naive_lsm_forward(
     from lsm_fusion.unproject import grid_centers, unproject_features
 
     cfg = model.config
-    b, v = images.shape[:2]
+    v = images.shape[1]
     centers = grid_centers(translate.float(), scale.float(), cfg.resolution)
     grids = []
     for i in range(v):
@@ -137,13 +142,29 @@ def agreement(a: Tensor, b: Tensor, threshold: float = 0.3) -> dict[str, float]:
     return {"max_abs_diff": float((a - b).abs().max()), "iou@0.3_agreement": float(inter / union.clamp(min=1)) if union else 1.0}
 
 
+def prepare_fast(model: nn.Module, use_bf16: bool, device: torch.device, **overrides: Any) -> nn.Module:
+    """The fast path as the commands build it (this CPU's layouts and fusion form, :mod:`p2v.cpu`), on a copy;
+    ``overrides``: arguments of :func:`~p2v.models.inference.prepare_for_inference` to change."""
+    from p2v.cpu import choices
+    from p2v.models.inference import prepare_for_inference
+
+    row = choices(device)
+    kw: dict[str, Any] = {
+        "bf16": use_bf16,
+        "channels_last": (row.channels_last_2d_inference, row.channels_last_3d_inference),
+        "fusion_channel_block": row.fusion_channel_block,
+    }
+    kw.update(overrides)
+    return prepare_for_inference(copy.deepcopy(model), **kw)
+
+
 def bench_row(
     name: str, views: list[int], repeats: int, use_bf16: bool, device: torch.device, do_compile: bool, compile_mode: str | None
 ) -> dict[str, Any]:
     """Reference vs fast (vs compiled) of one configuration at every view count."""
     from lsm_fusion import LSMConfig, LSMFusionNet
     from p2v.models import build_model
-    from p2v.models.inference import compile_for_inference, prepare_for_inference
+    from p2v.models.inference import compile_for_inference
 
     entry: dict[str, Any] = {"load_before": load()}
     lsm = name.startswith("LSM")
@@ -156,18 +177,18 @@ def bench_row(
         entry["model"] = f"Pix2Vox++/{name[0]} {name[1:]}^3"
     entry["parameters"] = sum(p.numel() for p in model.parameters())
     t0 = time.perf_counter()
-    fast = prepare_for_inference(copy.deepcopy(model), bf16=use_bf16)
+    fast = prepare_fast(model, use_bf16, device)
     entry["prepare_seconds"] = time.perf_counter() - t0
     compiled = compile_for_inference(fast, compile_mode) if do_compile else None
-    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)  # noqa: E731
+    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)
     for v in views:
         inputs = lsm_inputs(v, device) if lsm else (torch.randn(1, v, 3, 224, 224, device=device),)
 
-        def ref() -> Tensor:
+        def ref(inputs: tuple[Tensor, ...] = inputs) -> Tensor:
             with torch.no_grad():
                 return naive_lsm_forward(model, *inputs) if lsm else naive_forward(model, *inputs)
 
-        def fst(m: nn.Module = fast) -> Tensor:
+        def fst(m: nn.Module = fast, inputs: tuple[Tensor, ...] = inputs) -> Tensor:
             with torch.inference_mode(), autocast():
                 out = m(*inputs)
                 return out if isinstance(out, Tensor) else out.volume
@@ -202,9 +223,8 @@ def bench_row(
 def thread_sweep(views: list[int], repeats: int, use_bf16: bool, device: torch.device) -> dict[str, Any]:
     """Fast path of F32 at each thread count from 1 to the default, interleaved per view count."""
     from p2v.models import build_model
-    from p2v.models.inference import prepare_for_inference
 
-    fast = prepare_for_inference(build_model("F", 32).eval().to(device), bf16=use_bf16)
+    fast = prepare_fast(build_model("F", 32).eval().to(device), use_bf16, device)
     default = torch.get_num_threads()
     out: dict[str, Any] = {}
     for v in views:
@@ -212,7 +232,7 @@ def thread_sweep(views: list[int], repeats: int, use_bf16: bool, device: torch.d
         fns = {}
         for n in range(1, default + 1):
 
-            def run(n: int = n) -> None:
+            def run(n: int = n, x: Tensor = x) -> None:
                 torch.set_num_threads(n)
                 with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
                     fast(x)
@@ -222,6 +242,62 @@ def thread_sweep(views: list[int], repeats: int, use_bf16: bool, device: torch.d
         torch.set_num_threads(default)
         print(f"F32 fast {v} views: " + "  ".join(f"{k} {r['median_ms']:.1f} ms" for k, r in out[str(v)].items()), flush=True)
     torch.set_num_threads(default)
+    out["load"] = load()
+    return out
+
+
+def ablation(views: list[int], repeats: int, use_bf16: bool, device: torch.device) -> dict[str, Any]:
+    """F32: where the fast path's time goes, and what each of this CPU's choices is worth.
+
+    Per view count, interleaved: the parts of the fast path (encoder, decoder, fusion on the
+    decoder's outputs) and the whole fast path as the commands build it (``fast``) and with
+    one choice changed: the fusion's channel padding, channels-last of the 2-D or of the
+    3-D convolutions, bf16 (1 view only: where it does not pay it is slow).
+    """
+    from p2v.cpu import choices
+    from p2v.models import build_model
+
+    row = choices(device)
+    model = build_model("F", 32).eval().to(device)
+    cl = (row.channels_last_2d_inference, row.channels_last_3d_inference)
+    variants: dict[str, nn.Module] = {"fast": prepare_fast(model, use_bf16, device)}
+    variants[f"fusion_channel_block_{8 if row.fusion_channel_block == 1 else 1}"] = prepare_fast(
+        model, use_bf16, device, fusion_channel_block=8 if row.fusion_channel_block == 1 else 1
+    )
+    variants[f"channels_last_2d_{not cl[0]}"] = prepare_fast(model, use_bf16, device, channels_last=(not cl[0], cl[1]))
+    variants[f"channels_last_3d_{not cl[1]}"] = prepare_fast(model, use_bf16, device, channels_last=(cl[0], not cl[1]))
+    bf16_variant = prepare_fast(model, not use_bf16, device)
+    fast = variants["fast"]
+    out: dict[str, Any] = {"choices": row.to_dict()}
+    for v in views:
+        x = torch.randn(1, v, 3, 224, 224, device=device)
+        with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
+            feats = fast.encoder(x[0])
+            coarse, context = fast.decoder(feats)
+
+        def run(m: nn.Module, bf16: bool = use_bf16, x: Tensor = x) -> None:
+            with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                m(x)
+
+        def part(fn: Callable[[], Any]) -> Callable[[], None]:
+            def go() -> None:
+                with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
+                    fn()
+
+            return go
+
+        fns: dict[str, Callable[[], Any]] = {k: (lambda m=m: run(m)) for k, m in variants.items()}
+        fns["part_encoder"] = part(lambda x=x: fast.encoder(x[0]))
+        fns["part_decoder"] = part(lambda feats=feats: fast.decoder(feats))
+        fns["part_fusion"] = part(lambda c=context, k=coarse, v=v: fast.fusion(c, k, v))
+        if v == 1:
+            fns[f"bf16_{not use_bf16}"] = lambda: run(bf16_variant, not use_bf16)
+        e = time_interleaved(fns, repeats)
+        base = e["fast"]["median_ms"]
+        for r in e.values():
+            r["over_fast"] = r["median_ms"] / base
+        out[str(v)] = e
+        print(f"F32 ablation {v} views: " + "  ".join(f"{k} {r['median_ms']:.1f}" for k, r in e.items()) + " ms", flush=True)
     out["load"] = load()
     return out
 
@@ -246,11 +322,11 @@ def accuracy_guard(
     from p2v.data.augment import Preprocess
     from p2v.data.r2n2 import R2N2Dataset
     from p2v.metrics import iou
-    from p2v.models.inference import compile_for_inference, prepare_for_inference
+    from p2v.models.inference import compile_for_inference
 
     stem = resolve_model(model_stem, "uncalibrated")
     model, meta = load_checkpoint(stem, map_location=device)
-    fast = prepare_for_inference(copy.deepcopy(model), bf16=use_bf16)
+    fast = prepare_fast(model, use_bf16, device)
     compiled = compile_for_inference(fast, compile_mode) if do_compile else None
     res = model.config.resolution
     out: dict[str, Any] = {"model": str(stem), "model_config": meta.get("model_config"), "split": "test", "threshold": 0.3}
@@ -272,7 +348,7 @@ def accuracy_guard(
         e: dict[str, Any] = {"samples": n}
         for k, sc in scores.items():
             e[f"iou_{k}"] = statistics.fmean(sc)
-        for k in scores:
+        for k in scores:  # noqa: PLC0206 (the other runs against fp32)
             if k != "fp32":
                 e[f"iou_diff_{k}"] = e[f"iou_{k}"] - e["iou_fp32"]
                 e[f"iou_max_sample_diff_{k}"] = max(abs(a - b) for a, b in zip(scores[k], scores["fp32"], strict=True))
@@ -364,7 +440,11 @@ def plot_latency(results: dict[str, Any], path: Path) -> Path:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="bench.json", help="JSON file to write")
+    ap.add_argument("--out", default=None, help="JSON file to write (default: docs/results/bench_inference_<cpu kind>.json)")
+    ap.add_argument(
+        "--precision", choices=["auto", "fp32", "bf16"], default="auto", help="fast path dtype: auto = what p2v.cpu chose for this CPU"
+    )
+    ap.add_argument("--ablate", action="store_true", help="F32: time the fast path's parts and each CPU choice undone (p2v.cpu)")
     ap.add_argument("--views", type=int, nargs="+", default=[1, 2, 4, 8])
     ap.add_argument("--repeats", type=int, default=10, help="timed runs per view count (F32, LSM32)")
     ap.add_argument("--repeats-large", type=int, default=3, help="timed runs per view count for A32 and F128")
@@ -389,13 +469,18 @@ def main() -> None:
     ap.add_argument("--no-eval-guard", action="store_true", help="skip the p2v-eval guard of both routes")
     args = ap.parse_args()
 
-    from p2v.train import bf16_supported
+    from p2v.cpu import cpu_kind
+    from p2v.cpu import use_bf16 as resolve_bf16
 
     global CLOCK
     CLOCK = set_threads_and_clock(ap, args.threads, args.clock)
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    use_bf16 = bf16_supported(dev)
+    use_bf16 = resolve_bf16(dev, args.precision)
+    if args.out is None:
+        args.out = str(Path(__file__).resolve().parents[1] / "docs" / "results" / f"bench_inference_{cpu_kind()}.json")
     results: dict[str, Any] = {
+        "machine": machine(dev),
+        "precision": args.precision,
         "device": torch.cuda.get_device_name() if dev.type == "cuda" else platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "torch": torch.__version__,
@@ -404,8 +489,8 @@ def main() -> None:
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "bf16": use_bf16,
         "load_start": load(),
-        "fast_path": "p2v.models.inference.prepare_for_inference: BN folded, channels-last, bf16 weights + autocast,"
-        " GEMM 2^3 deconv, concat-free mctx",
+        "fast_path": "p2v.models.inference.prepare_for_inference with p2v.cpu's choices: BN folded, channels-last per"
+        " convolution family, bf16 weights + autocast where it pays, GEMM 2^3 deconv, concat-free mctx (channel-padded on AVX2)",
         "reference": "fp32 eager NCHW, Python loop over views (torch.no_grad)",
         "configs": {},
     }
@@ -414,6 +499,10 @@ def main() -> None:
         repeats = args.repeats_large if name in LARGE else args.repeats
         do_compile = args.compile and name in args.compile_configs
         results["configs"][name] = bench_row(name, args.views, repeats, use_bf16, dev, do_compile, args.compile_mode)
+        with open(args.out, "w") as fh:
+            json.dump(results, fh, indent=2)
+    if args.ablate:
+        results["ablation_F32"] = ablation(args.views, args.repeats, use_bf16, dev)
         with open(args.out, "w") as fh:
             json.dump(results, fh, indent=2)
     if "F32" in args.configs and not args.no_thread_sweep and torch.get_num_threads() > 1:

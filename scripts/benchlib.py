@@ -28,3 +28,11 @@ def set_threads_and_clock(ap: argparse.ArgumentParser, threads: int, clock: str)
     if clock == "thread" and torch.get_num_threads() != 1:
         ap.error("--clock thread measures one thread's CPU time: use it with --threads 1")
     return CLOCKS[clock]
+
+
+def machine(device=None) -> dict:
+    """What every benchmark JSON records about where it ran: CPU model, ISA, CPU kind and the
+    choices :mod:`p2v.cpu` makes for it, cores, torch threads, torch version, load averages."""
+    from p2v.cpu import describe
+
+    return {**describe(device), "load": load()}

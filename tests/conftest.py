@@ -1,4 +1,10 @@
-"""Shared fixtures: one thread count for the suite, untrained checkpoints of both routes."""
+"""Shared fixtures: one thread count for the suite, untrained checkpoints of both routes.
+
+The suite runs on pytest-xdist workers (``-n auto`` in pyproject.toml, one per core): each
+worker gets its share of the cores as torch threads, so that workers do not oversubscribe
+the machine. Every test writes under its own ``tmp_path``; the module-scoped fixtures build
+their data once per worker (``--dist loadfile`` keeps a file's tests on one worker).
+"""
 
 import os
 from pathlib import Path
@@ -6,7 +12,15 @@ from pathlib import Path
 import pytest
 import torch
 
-torch.set_num_threads(min(2, os.cpu_count() or 1))
+
+def _threads() -> int:
+    """Torch threads per test process: the cores shared among the xdist workers, at most 2."""
+    cores = os.cpu_count() or 1
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+    return max(1, min(2, cores // max(workers, 1)))
+
+
+torch.set_num_threads(_threads())
 
 
 @pytest.fixture(scope="module")

@@ -223,8 +223,8 @@ def test_compare_registry_a_new_row_is_one_entry(checkpoints, tmp_path, monkeypa
 
 
 def test_many_views_are_chunked_and_fused_exactly():
-    """200 views go through encoder/decoder at most `chunk` at a time (bounded memory) and the
-    fusion over all coarse volumes equals the one-batch forward."""
+    """40 views go through encoder/decoder at most `chunk` at a time (bounded memory: three
+    chunks, the last one short) and the fusion over all coarse volumes equals the one-batch forward."""
     import torch
 
     from p2v.models import build_model
@@ -234,10 +234,10 @@ def test_many_views_are_chunked_and_fused_exactly():
     model = build_model("F", 32).eval()
     seen: list[int] = []
     model.encoder.register_forward_hook(lambda m, i, o: seen.append(i[0].shape[0]))
-    views = torch.randn(200, 3, 224, 224)
+    views = torch.randn(40, 3, 224, 224)
     rec = reconstruct_uncalibrated(model, views, chunk=16, bf16=False)
-    assert max(seen) <= 16 and sum(seen) == 200
-    small = views[:24]
+    assert seen == [16, 16, 8]
+    small = views[:12]
     chunked = reconstruct_uncalibrated(model, small, chunk=5, bf16=False).probabilities
     with torch.inference_mode():
         whole = model(small[None]).volume[0].numpy()

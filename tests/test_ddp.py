@@ -210,7 +210,10 @@ def test_torchrun_cli_trains_pix2vox_f_without_stride_warnings(ddp_root, tmp_pat
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "p2v.cli", "train"]
     cmd += ["--data", str(ddp_root), "--out", str(tmp_path / "run"), "--variant", "F", "--batch-size", "2", "--workers", "0"]
     cmd += ["--stage1-epochs", "1", "--stage2-epochs", "0", "--steps-per-epoch", "1"]
-    proc = subprocess.run(cmd, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=300)
+    # The CPU kind whose choices are float32 and channels-last for both convolution families
+    # (p2v.cpu), whatever this machine's kind.
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "P2V_CPU_KIND": "avx512"}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "best validation IoU" in proc.stdout
     assert "Grad strides do not match" not in proc.stderr, proc.stderr[-3000:]

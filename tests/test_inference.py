@@ -19,6 +19,7 @@ from p2v.models.inference import (
     is_prepared,
     pool_before_relu,
     prepare_for_inference,
+    to_channels_last,
     use_fast_fusion,
 )
 
@@ -83,21 +84,41 @@ def test_gemm_conv_transpose_equals_the_convolution(size):
     assert torch.equal(gemm.weight, conv.weight.detach())
 
 
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("block", [1, 8])  # 1: the share rides along (AVX-512); 8: outputs padded to 16 (AVX2)
 @pytest.mark.parametrize("views", [1, 3])
-def test_fast_fusion_equals_the_multi_scale_context_fusion(views):
+def test_fast_fusion_equals_the_multi_scale_context_fusion(views, block, channels_last):
     torch.manual_seed(2)
     fusion = _randomise_batchnorm(MultiScaleContextFusion(9, 9, clamp=True)).eval()
     fold_batchnorm(fusion)
     holder = nn.Sequential(fusion)
-    assert use_fast_fusion(holder) == 1
+    assert use_fast_fusion(holder, block) == 1
     fast = holder[0]
     assert isinstance(fast, FastMultiScaleContextFusion)
+    assert all(c.out_channels % block == 0 for c in [fast.first, *fast.merged])
     context, values = torch.randn(2 * views, 9, 8, 8, 8), torch.rand(2 * views, 1, 8, 8, 8)
+    if channels_last:
+        to_channels_last(fast)
+        context = context.contiguous(memory_format=torch.channels_last_3d)
     with torch.inference_mode():
         ref_v, ref_w = fusion(context, values, views)
         out_v, out_w = fast(context, values, views)
     assert torch.allclose(out_v, ref_v, atol=1e-5)
     assert torch.allclose(out_w, ref_w, atol=1e-5)
+    if views > 1:
+        assert float((out_w - 1 / views).abs().max()) > 0.01  # the scores do differ between views
+
+
+def test_decoder_context_is_channels_last_and_the_same(f32_model):
+    """The prepared decoder hands the fusion a channels-last context (its convolutions' layout),
+    with the values of the plain decoder's."""
+    feats = torch.randn(2, 64, 7, 7)
+    fast = prepare_for_inference(copy.deepcopy(f32_model), bf16=False)
+    with torch.inference_mode():
+        ref_c, ref_ctx = f32_model.decoder(feats)
+        c, ctx = fast.decoder(feats)
+    assert ctx.is_contiguous(memory_format=torch.channels_last_3d)
+    assert torch.allclose(ctx, ref_ctx, atol=1e-5) and torch.allclose(c, ref_c, atol=1e-5)
 
 
 def test_prepared_model_matches_fp32_and_bf16_stays_close(f32_model):
@@ -150,3 +171,70 @@ def test_lsm_prepared_matches_fp32():
         ref = model(*args).volume
         out = prepare_for_inference(copy.deepcopy(model), bf16=False)(*args).volume
     assert torch.allclose(out, ref, atol=1e-5), float((out - ref).abs().max())
+
+
+def test_cpu_table_puts_bf16_only_where_it_pays(monkeypatch, capsys):
+    """Every CPU kind has a row; bf16 only on the kinds with native bf16; "fp32" and "bf16"
+    override the table, and bf16 forced where it was measured slower says so (one line, once)."""
+    from p2v import cpu
+
+    monkeypatch.delenv("P2V_PRECISION", raising=False)
+    cpu.set_precision(None)
+    assert set(cpu.CHOICES) == set(cpu.KINDS)
+    for kind in cpu.KINDS:
+        monkeypatch.setenv("P2V_CPU_KIND", kind)
+        row = cpu.choices("cpu")
+        assert row.kind == kind
+        native = kind in ("amx", "avx512_bf16")
+        assert cpu.use_bf16("cpu") is native and cpu.use_bf16("cpu", training=True) is native
+        assert cpu.use_bf16("cpu", "fp32") is False and cpu.use_bf16("cpu", False) is False
+        assert (row.fusion_channel_block == 8) is (kind == "avx2")
+    monkeypatch.setenv("P2V_CPU_KIND", "avx2")
+    cpu._warned.clear()
+    capsys.readouterr()
+    assert cpu.use_bf16("cpu", "bf16") and cpu.use_bf16("cpu", "bf16")
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "17x slower" in err
+    monkeypatch.setenv("P2V_PRECISION", "bf16")
+    assert cpu.use_bf16("cpu") and cpu.requested_precision() == "bf16"
+    cpu.set_precision("fp32")  # the command-line flag wins over the environment
+    try:
+        assert not cpu.use_bf16("cpu")
+    finally:
+        cpu.set_precision(None)
+    monkeypatch.setenv("P2V_CPU_KIND", "pentium")
+    from p2v.errors import P2VError
+
+    with pytest.raises(P2VError, match="not a CPU kind"):
+        cpu.choices("cpu")
+
+
+def test_onednn_isa_cap_lowers_the_kind(monkeypatch):
+    from p2v import cpu
+
+    monkeypatch.delenv("P2V_CPU_KIND", raising=False)
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    cpu.detected_kind.cache_clear()
+    try:
+        assert cpu.cpu_kind() in ("avx2", "default")
+    finally:
+        monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
+        cpu.detected_kind.cache_clear()
+    info = cpu.describe("cpu")
+    assert info["cpu_model"] and info["cpu_kind"] in cpu.KINDS and info["choices"]["kind"] == info["cpu_kind"]
+
+
+@pytest.mark.parametrize("kind", ["avx2", "amx"])
+def test_inference_model_applies_the_cpu_row(f32_model, monkeypatch, kind):
+    """inference_model builds what the CPU kind's row says: the padded fusion and fp32 on AVX2,
+    the unpadded fusion and bf16 weights on AMX (built only, not run: bf16 is slow on AVX2)."""
+    monkeypatch.delenv("P2V_PRECISION", raising=False)
+    monkeypatch.setenv("P2V_CPU_KIND", kind)
+    fast = inference_model(f32_model, "cpu")
+    assert fast.fusion.channel_block == (8 if kind == "avx2" else 1)
+    assert fast.p2v_inference["bf16"] is (kind == "amx")
+    assert fast.encoder.layer1[0].weight.is_contiguous(memory_format=torch.channels_last)
+    if kind == "avx2":
+        x = torch.randn(1, 2, 3, 224, 224)
+        with torch.inference_mode():
+            assert torch.allclose(fast(x).volume, f32_model(x).volume, atol=1e-5)

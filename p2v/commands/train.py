@@ -41,7 +41,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--patience", type=int, default=4, help="plateau schedule: epochs without a better val IoU before lr is halved")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast where the CPU/GPU supports it (default on: 2.4x fp32 training on AVX-512/AMX CPUs, same IoU; --no-bf16 for fp32)")
+    p.add_argument(
+        "--precision", choices=["auto", "fp32", "bf16"], default=None,
+        help="auto (default): bf16 autocast where this CPU kind measured it to pay (AVX-512-BF16/AMX: 2.5x fp32; AVX2: fp32,"
+        " bf16 is 17x slower there), or a GPU with bf16; fp32; bf16 (forced, with a warning where it is slower). See docs/performance.md",
+    )
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="--bf16 = --precision auto, --no-bf16 = --precision fp32")
     p.add_argument("--random-yaw", action="store_true", help="calibrated route: rotate each scene by a random yaw (cameras + voxels)")
     p.add_argument("--categories", help="comma-separated synset ids to train on")
     p.add_argument("--max-objects-per-category", type=int)
@@ -107,7 +112,7 @@ def config_from_args(args: argparse.Namespace):
         batch_size=args.batch_size,
         workers=args.workers,
         seed=args.seed,
-        bf16=args.bf16,
+        bf16=precision(args) != "fp32",
         random_yaw=args.random_yaw,
         val_views=args.val_views,
         max_objects_per_category=args.max_objects_per_category,
@@ -121,8 +126,18 @@ def config_from_args(args: argparse.Namespace):
     )
 
 
+def precision(args: argparse.Namespace) -> str:
+    """``--precision``, else ``--bf16`` (auto) / ``--no-bf16`` (fp32), else auto."""
+    if args.precision is not None:
+        return args.precision
+    return "fp32" if args.bf16 is False else "auto"
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
+    from p2v.cpu import set_precision
+
+    set_precision(precision(args))  # "bf16" forces it where the CPU table says it does not pay
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0

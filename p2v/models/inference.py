@@ -38,12 +38,15 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import itertools
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from p2v.cpu import choices, use_bf16
+from p2v.models.decoder import Decoder
 from p2v.models.fusion import MultiScaleContextFusion, _check, _ScoredFusion
 
 _CONVS = (nn.Conv1d, nn.Conv2d, nn.Conv3d)
@@ -79,7 +82,7 @@ def fold_batchnorm(model: nn.Module) -> int:
     for module in list(model.modules()):
         if isinstance(module, nn.Sequential):
             names = list(module._modules)
-            for a, b in zip(names, names[1:]):
+            for a, b in itertools.pairwise(names):
                 conv, bn = module._modules[a], module._modules[b]
                 if conv is not None and bn is not None and _foldable(conv, bn):
                     module._modules[a] = _fold(conv, bn)
@@ -154,38 +157,52 @@ class FastMultiScaleContextFusion(_ScoredFusion):
     Same scores up to rounding. The score layer ``s = W · cat(f1, f2, f3, f4) + b`` is split
     into its shares ``W_k · f_k``. With ``h`` hidden channels, the convolution that reads
     ``f_k`` (k = 1, 2, 3) gets one more output channel, the share ``W_k · f_k``, next to the
-    ``h`` channels of ``f_(k+1)``; a last ``h -> 1`` convolution gives ``W_4 · f4``. The share
-    channel rides along into the next convolution with zero weights (so from the second
-    hidden layer on the inputs have ``h + 1`` channels, which oneDNN also runs faster than
-    ``h = 9``). Shares are summed in float32. With one view the scoring network is skipped.
+    ``h`` channels of ``f_(k+1)``; a last ``h -> 1`` convolution gives ``W_4 · f4``. Shares
+    are summed in float32. With one view the scoring network is skipped.
+
+    Two forms, by ``channel_block`` (:attr:`p2v.cpu.CpuChoices.fusion_channel_block`):
+
+    * 1 (AVX-512): the share channel rides along into the next convolution with zero
+      weights (so from the second hidden layer on the inputs have ``h + 1`` channels, which
+      oneDNN runs as fast as ``h`` there) and is read back from the activated output;
+    * ``b`` > 1 (AVX2, ``b`` = 8): every convolution's outputs are padded with zero filters
+      to a multiple of ``b`` (9 + 1 -> 16). oneDNN's AVX2 kernels compute output channels in
+      blocks of 8, and a partial block costs more than a full one (8 views at 32³, one
+      thread: 9 -> 16 in 27 ms, 9 -> 10 in 33 ms, 10 -> 10 in 38 ms). The next layer reads
+      only the ``h`` hidden channels, copied out of the padded output with the activation;
+      the share is read from the raw output.
     """
 
-    def __init__(self, fusion: MultiScaleContextFusion):
+    def __init__(self, fusion: MultiScaleContextFusion, channel_block: int = 1):
         super().__init__(fusion.clamp)
         layers = list(fusion.layers)
         if len(layers) < 2:
             raise ValueError("FastMultiScaleContextFusion needs at least two hidden layers")
+        if channel_block < 1:
+            raise ValueError(f"channel_block must be at least 1, not {channel_block}")
         convs = [seq[0] for seq in layers]
         score_conv = fusion.score_layer[0]
         for seq in [*layers, fusion.score_layer]:
             if not isinstance(seq[1], nn.Identity):
-                raise ValueError("FastMultiScaleContextFusion needs BatchNorm folded first (fold_batchnorm)")
+                raise ValueError("FastMultiScaleContextFusion needs BatchNorm folded first (fold_batchnorm)")  # noqa: TRY004 (a state, not a type)
         self.negative_slope = float(layers[0][2].negative_slope)
         self.score_slope = float(fusion.score_layer[2].negative_slope)
+        self.channel_block = channel_block
         h = convs[0].out_channels
         self.hidden = h
         ws = score_conv.weight.detach().float()  # (1, 4h, 3, 3, 3)
         shares = [ws[:, i * h : (i + 1) * h] for i in range(len(convs))]
-        self.first = _conv3d_from(convs[0].weight.detach().float(), _bias(convs[0]), convs[0])
+        padded = channel_block > 1
+        self.first = _conv3d_from(*_pad_filters(convs[0].weight.detach().float(), _bias(convs[0]), channel_block), convs[0])
         merged = []
         for i in range(1, len(convs)):
             w = torch.cat([convs[i].weight.detach().float(), shares[i - 1]], dim=0)  # (h + 1, h, 3, 3, 3)
             b = torch.cat([_bias(convs[i]), torch.zeros(1)])
-            if i >= 2:
+            if i >= 2 and not padded:
                 w = F.pad(w, (0, 0, 0, 0, 0, 0, 0, 1))  # input channel h: the share, zero weights
-            merged.append(_conv3d_from(w, b, convs[i]))
+            merged.append(_conv3d_from(*_pad_filters(w, b, channel_block), convs[i]))
         self.merged = nn.ModuleList(merged)
-        w_last = F.pad(shares[-1], (0, 0, 0, 0, 0, 0, 0, 1))
+        w_last = shares[-1] if padded else F.pad(shares[-1], (0, 0, 0, 0, 0, 0, 0, 1))
         self.last = _conv3d_from(w_last, _bias(score_conv), score_conv)
 
     def forward(self, context: Tensor, values: Tensor, views: int) -> tuple[Tensor, Tensor]:
@@ -198,6 +215,8 @@ class FastMultiScaleContextFusion(_ScoredFusion):
         return fused, values.new_ones(values.shape[0], 1, 1, *values.shape[2:])
 
     def score(self, context: Tensor) -> Tensor:
+        if self.channel_block > 1:
+            return self._score_padded(context)
         h, slope = self.hidden, self.negative_slope
         x = F.leaky_relu(self.first(context), slope)
         total = None
@@ -215,6 +234,43 @@ class FastMultiScaleContextFusion(_ScoredFusion):
             total = share if total is None else total + share
         total = total + self.last(x).float()
         return F.leaky_relu(total, self.score_slope)
+
+    def _score_padded(self, context: Tensor) -> Tensor:
+        h = self.hidden
+        x = self._hidden(self.first(context))
+        total = None
+        for conv in self.merged:
+            y = conv(x)
+            share = y[:, h : h + 1].float()
+            x = self._hidden(y)
+            total = share if total is None else total + share
+        total = total + self.last(x).float()
+        return F.leaky_relu(total, self.score_slope)
+
+    def _hidden(self, y: Tensor) -> Tensor:
+        """Leaky ReLU of the first ``hidden`` channels of a padded output, as a dense tensor.
+
+        A copy into a (voxels, hidden) matrix, then the activation in place: an elementwise
+        operation straight on the strided channel slice runs 5x slower. The result is
+        channels-last when ``y`` is (the layout the convolutions run in); else contiguous.
+        """
+        h = self.hidden
+        if not y.is_contiguous(memory_format=torch.channels_last_3d):
+            return F.leaky_relu(y[:, :h].contiguous(), self.negative_slope)
+        n, c, d, hh, w = y.shape
+        rows = y.permute(0, 2, 3, 4, 1).reshape(-1, c)  # a view: channels-last is (voxels, c) row-major
+        out = torch.empty(rows.shape[0], h, dtype=y.dtype, device=y.device)
+        out.copy_(rows[:, :h])
+        F.leaky_relu_(out, self.negative_slope)
+        return out.view(n, d, hh, w, h).permute(0, 4, 1, 2, 3)
+
+
+def _pad_filters(weight: Tensor, bias: Tensor, block: int) -> tuple[Tensor, Tensor]:
+    """Zero filters (and biases) appended to make the output channels a multiple of ``block``."""
+    extra = -weight.shape[0] % block
+    if not extra:
+        return weight, bias
+    return F.pad(weight, (0, 0, 0, 0, 0, 0, 0, 0, 0, extra)), F.pad(bias, (0, extra))
 
 
 def _bias(conv: nn.Module) -> Tensor:
@@ -243,7 +299,7 @@ def pool_before_relu(model: nn.Module) -> int:
         if not isinstance(module, nn.Sequential):
             continue
         names = [n for n in module._modules if not isinstance(module._modules[n], nn.Identity)]
-        for a, b in zip(names, names[1:]):
+        for a, b in itertools.pairwise(names):
             relu, pool = module._modules[a], module._modules[b]
             if type(relu) is nn.ReLU and isinstance(pool, (nn.MaxPool1d, nn.MaxPool2d, nn.MaxPool3d)):
                 module._modules[a], module._modules[b] = pool, relu
@@ -251,14 +307,44 @@ def pool_before_relu(model: nn.Module) -> int:
     return swaps
 
 
-def use_fast_fusion(model: nn.Module) -> int:
-    """Replace every (BatchNorm-folded) MultiScaleContextFusion by a :class:`FastMultiScaleContextFusion`; in place."""
+def use_fast_fusion(model: nn.Module, channel_block: int = 1) -> int:
+    """Replace every (BatchNorm-folded) MultiScaleContextFusion by a :class:`FastMultiScaleContextFusion`
+    (outputs padded to multiples of ``channel_block``); in place."""
     n = 0
     for module in list(model.modules()):
         for name, child in list(module.named_children()):
             if type(child) is MultiScaleContextFusion:
-                setattr(module, name, FastMultiScaleContextFusion(child))
+                setattr(module, name, FastMultiScaleContextFusion(child, channel_block))
                 n += 1
+    return n
+
+
+class ChannelsLastContextDecoder(Decoder):
+    """A :class:`~p2v.models.decoder.Decoder` whose context comes out channels-last when its
+    features are (what the fusion's convolutions read; else they reorder it first).
+
+    The one-channel coarse volume is the same memory in either layout; only its strides say
+    which, and the concatenation follows the strides of its inputs. Same values.
+    """
+
+    def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:
+        n = features.shape[0]
+        last_features = self.layers(features.reshape(n, self.grid_channels, 2, 2, 2))
+        coarse = self.head(last_features)
+        if last_features.is_contiguous(memory_format=torch.channels_last_3d) and coarse.is_contiguous():
+            d, h, w = coarse.shape[2:]
+            coarse = coarse.as_strided(coarse.shape, (d * h * w, 1, h * w, w, 1))  # one channel: a view
+        context = torch.cat((last_features, coarse.to(last_features.dtype)), dim=1)
+        return coarse, context
+
+
+def use_channels_last_context(model: nn.Module) -> int:
+    """Make every plain :class:`~p2v.models.decoder.Decoder` a :class:`ChannelsLastContextDecoder`; in place."""
+    n = 0
+    for m in model.modules():
+        if type(m) is Decoder:
+            m.__class__ = ChannelsLastContextDecoder
+            n += 1
     return n
 
 
@@ -294,19 +380,21 @@ def cast_weights(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> int:
     return n
 
 
-def to_channels_last(model: nn.Module) -> nn.Module:
-    """Channels-last weights for every 2-D and 3-D convolution (in place).
+def to_channels_last(model: nn.Module, conv2d: bool = True, conv3d: bool = True) -> nn.Module:
+    """Channels-last weights for the 2-D (``conv2d``) and 3-D (``conv3d``) convolutions (in place).
 
-    On this project's CPUs oneDNN runs the small-channel 3-D (transposed) convolutions of the
-    decoder, fusion and refiner 2–3× faster in channels-last-3d than in NCDHW, backward
-    included; activations follow the weights' layout. State dicts stay loadable either way.
-    Training uses it too (``p2v.train`` re-exports it).
+    oneDNN runs the small-channel 3-D (transposed) convolutions of the decoder, fusion and
+    refiner 2–3× faster in channels-last-3d than in NCDHW on the AVX-512 machine (backward
+    included), 1.2× on the AVX2 one; the 2-D family differs between CPUs and between
+    inference and training, so :mod:`p2v.cpu` chooses each (``choices().channels_last_*``).
+    Activations follow the weights' layout. State dicts stay loadable either way. Training
+    uses it too (``p2v.train`` re-exports it).
     """
     for m in model.modules():
         w = getattr(m, "weight", None)
-        if isinstance(m, (nn.Conv3d, nn.ConvTranspose3d)) and w is not None:
+        if isinstance(m, (nn.Conv3d, nn.ConvTranspose3d)) and w is not None and conv3d:
             w.data = w.data.contiguous(memory_format=torch.channels_last_3d)
-        elif isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) and w is not None:
+        elif isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) and w is not None and conv2d:
             w.data = w.data.contiguous(memory_format=torch.channels_last)
     return model
 
@@ -314,25 +402,29 @@ def to_channels_last(model: nn.Module) -> nn.Module:
 PREPARED = "p2v_inference"  # attribute set by prepare_for_inference: {"bf16": bool}
 
 
-def bf16_supported(device: torch.device) -> bool:
-    """bf16 pays on this device: a CUDA GPU that supports it, or a CPU with AVX-512(-BF16)/AMX."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    cap = torch.backends.cpu.get_cpu_capability()
-    return "AVX512" in cap or "AMX" in cap
+def bf16_supported(device: str | torch.device, training: bool = False) -> bool:
+    """Whether bf16 runs here, for inference or ``training``: the measured choice of :mod:`p2v.cpu`
+    for this CPU kind (a CUDA GPU: where it supports bf16), or what ``--precision`` /
+    ``P2V_PRECISION`` force."""
+    return use_bf16(device, "auto", training)
 
 
 def is_prepared(model: nn.Module) -> bool:
     return getattr(model, PREPARED, None) is not None
 
 
-def inference_model(model: nn.Module, device: str | torch.device = "cpu", bf16: bool = True, fast: bool = True) -> nn.Module:
+def inference_model(
+    model: nn.Module, device: str | torch.device = "cpu", bf16: bool | str = True, fast: bool = True
+) -> nn.Module:
     """The fast inference form of ``model`` on ``device``.
 
-    A prepared copy (:func:`prepare_for_inference`, bf16 when ``bf16`` and the device
-    supports it); the original stays as it was. A model that is already prepared is moved to
-    ``device`` and returned as it is. ``fast=False``: ``model`` itself in eval mode on
-    ``device``, unchanged (float32). Run the result under :func:`inference_autocast`.
+    A prepared copy (:func:`prepare_for_inference` with this CPU's choices of :mod:`p2v.cpu`:
+    layouts, fusion form, and bf16 where it pays); the original stays as it was. ``bf16``:
+    True or ``"auto"`` (bf16 where the table says it pays, or as ``P2V_PRECISION`` forces),
+    False or ``"fp32"``, ``"bf16"`` (forced, with a warning where it is slower). A model that
+    is already prepared is moved to ``device`` and returned as it is. ``fast=False``:
+    ``model`` itself in eval mode on ``device``, unchanged (float32). Run the result under
+    :func:`inference_autocast`.
     """
     device = torch.device(device)
     if is_prepared(model):
@@ -342,7 +434,13 @@ def inference_model(model: nn.Module, device: str | torch.device = "cpu", bf16: 
     was_training = model.training
     fast = copy.deepcopy(model.eval()).to(device)
     model.train(was_training)
-    return prepare_for_inference(fast, bf16=bf16 and bf16_supported(device))
+    row = choices(device)
+    return prepare_for_inference(
+        fast,
+        bf16=use_bf16(device, bf16),
+        channels_last=(row.channels_last_2d_inference, row.channels_last_3d_inference),
+        fusion_channel_block=row.fusion_channel_block,
+    )
 
 
 def inference_autocast(model: nn.Module, device: str | torch.device = "cpu"):
@@ -387,15 +485,19 @@ def prepare_for_inference(
     model: nn.Module,
     bf16: bool = False,
     fold: bool = True,
-    channels_last: bool = True,
+    channels_last: bool | tuple[bool, bool] = True,
     gemm_deconv: bool = True,
     fast_fusion: bool = True,
+    fusion_channel_block: int | None = None,
 ) -> nn.Module:
     """Eval mode, max pooling before ReLU, BatchNorm folded, channels-last, bf16 weights when ``bf16``, big transposed
     convolutions as matrix products (``gemm_deconv``), the concatenation-free multi-scale
     context-aware fusion (``fast_fusion``, needs ``fold``); in place.
 
-    Run the result under ``torch.inference_mode()`` and, when ``bf16``, under
+    ``channels_last``: both convolution families, or ``(conv2d, conv3d)``.
+    ``fusion_channel_block``: see :class:`FastMultiScaleContextFusion` (None: this CPU's
+    choice, :attr:`p2v.cpu.CpuChoices.fusion_channel_block`). Run the result under
+    ``torch.inference_mode()`` and, when ``bf16``, under
     ``torch.autocast(device_type, dtype=torch.bfloat16)``.
     """
     model.eval()
@@ -406,29 +508,35 @@ def prepare_for_inference(
     if fold:
         fold_batchnorm(model)
         if fast_fusion:
-            use_fast_fusion(model)
+            if fusion_channel_block is None:
+                param = next(model.parameters(), None)
+                fusion_channel_block = choices(param.device if param is not None else None).fusion_channel_block
+            use_fast_fusion(model, fusion_channel_block)
     if bf16:
         cast_weights(model, torch.bfloat16)
-    if channels_last:
-        to_channels_last(model)
+    cl2d, cl3d = (channels_last, channels_last) if isinstance(channels_last, bool) else channels_last
+    to_channels_last(model, cl2d, cl3d)
+    use_channels_last_context(model)
     if gemm_deconv:
         use_gemm_conv_transpose(model)
     return model
 
 
 __all__ = [
+    "ChannelsLastContextDecoder",
     "FastMultiScaleContextFusion",
     "GemmConvTranspose3d",
     "bf16_supported",
     "cast_weights",
+    "compile_for_inference",
     "fold_batchnorm",
     "inference_autocast",
     "inference_model",
-    "compile_for_inference",
     "is_prepared",
     "pool_before_relu",
     "prepare_for_inference",
     "to_channels_last",
+    "use_channels_last_context",
     "use_fast_fusion",
     "use_gemm_conv_transpose",
 ]

@@ -11,6 +11,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from p2v.cpu import choices as cpu_choices
 from p2v.errors import P2VError
 from p2v.models.inference import bf16_supported, to_channels_last
 from p2v.train.config import Stage, TrainConfig
@@ -188,7 +189,7 @@ def _start(cfg: TrainConfig, device, backbone_weights: str | None) -> tuple[_Run
     if cfg.batch_size % ranks.world:
         raise P2VError(f"the batch size ({cfg.batch_size}, the global batch) must be a multiple of the number of processes ({ranks.world})")
     dtype = model_dtype(cfg)
-    use_bf16 = cfg.bf16 and dtype == torch.float32 and bf16_supported(device)
+    use_bf16 = cfg.bf16 and dtype == torch.float32 and bf16_supported(device, training=True)  # p2v.cpu's choice (or --precision)
     out = Path(cfg.out)
     if ranks.is_main:
         out.mkdir(parents=True, exist_ok=True)
@@ -202,8 +203,9 @@ def _start(cfg: TrainConfig, device, backbone_weights: str | None) -> tuple[_Run
     if ranks.distributed:
         model = sync_batchnorm(model, device)
         broadcast_module_state(model, ranks)
-    if cfg.channels_last:
-        to_channels_last(model)
+    if cfg.channels_last:  # per convolution family, as measured on this CPU kind (p2v.cpu)
+        row = cpu_choices(device)
+        to_channels_last(model, row.channels_last_2d_training, row.channels_last_3d_training)
 
     # The learning curve across legs: every invocation (a fresh start, a resume, an --init
     # from other weights) is one leg; samples_seen counts on from the weights it starts from.

@@ -1,0 +1,247 @@
+"""Per-CPU choices of the fast paths: which dtype, memory layout and fusion form pay on this CPU.
+
+The CPUs this project meets differ in what pays: on an AVX-512 CPU with AMX-BF16 bf16
+autocast runs Pix2Vox++/F training 2.5× faster than fp32, on an AVX2 CPU (no AVX-512, no
+AMX) bf16 is emulated and the same step runs 17× *slower* than fp32. So nothing is assumed:
+:data:`CHOICES` maps each CPU kind (:func:`cpu_kind`) to the choices measured on it
+(``scripts/bench.py``, ``scripts/bench_train.py``; the numbers and how to re-measure them are
+in docs/performance.md and ``docs/results/bench_*_{kind}.json``), and the commands apply them
+through :func:`choices` and :func:`use_bf16`:
+
+* ``bf16_inference`` / ``bf16_training``: bf16 weights and autocast for inference, bf16
+  autocast for training;
+* ``channels_last_2d`` / ``channels_last_3d``: channels-last weights (and so activations) for
+  the 2-D convolutions (image encoders) and the 3-D ones (decoders, fusion, refiner, 3-D
+  U-Net), chosen separately for inference and training;
+* ``fusion_channel_block``: the inference form of the multi-scale context-aware fusion pads
+  the output channels of its convolutions to a multiple of this (oneDNN's AVX2 kernels work
+  on blocks of 8 channels: a 9 -> 16 convolution costs less than a 9 -> 10 one); 1: no padding;
+* ``compile_inference``: whether ``torch.compile`` pays for one reconstruction (it does not
+  anywhere measured: tens of seconds of compilation per view count).
+
+Overrides: ``precision`` arguments (``"auto"``, ``"fp32"``, ``"bf16"``, the commands'
+``--precision``) and, process-wide, :func:`set_precision` or the environment variable
+``P2V_PRECISION``; ``P2V_CPU_KIND`` names the kind to use instead of the detected one (to
+reproduce another kind's choices). oneDNN's ``ONEDNN_MAX_CPU_ISA`` caps the kind (an AMX CPU
+limited to AVX2 instructions gets the AVX2 row). Forcing bf16 where the table says it does
+not pay prints a one-line warning with the measured slowdown: never silently slow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import sys
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
+
+import torch
+
+PRECISIONS = ("auto", "fp32", "bf16")
+KINDS = ("amx", "avx512_bf16", "avx512", "avx2", "default")
+
+
+@dataclass(frozen=True)
+class CpuChoices:
+    """What pays on one CPU kind (see the module docstring); ``measured`` says where the row comes from."""
+
+    kind: str
+    bf16_inference: bool
+    bf16_training: bool
+    channels_last_2d_inference: bool
+    channels_last_3d_inference: bool
+    channels_last_2d_training: bool
+    channels_last_3d_training: bool
+    fusion_channel_block: int
+    compile_inference: bool
+    measured: str
+    bf16_slowdown: float | None = None  # bf16 time / fp32 time where bf16 does not pay (measured)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# The decision table. Numbers: docs/performance.md, docs/results/bench_*.json.
+CHOICES: dict[str, CpuChoices] = {
+    # AVX-512 + AMX-BF16 (the reference machine, 2 cores): bf16 autocast 2.5x fp32 in training
+    # (15 -> 41 samples/s, Pix2Vox++/F stage 1), inference fast path 7.6 ms at 1 view with bf16;
+    # channels-last 2-3x faster for the 3-D convolutions (backward included).
+    "amx": CpuChoices("amx", True, True, True, True, True, True, 1, False, "measured (AVX-512 + AMX-BF16, 2 cores)"),
+    # AVX-512-BF16 without AMX: native bf16 dot products (no emulation); not measured here,
+    # so the AMX row's choices.
+    "avx512_bf16": CpuChoices("avx512_bf16", True, True, True, True, True, True, 1, False, "not measured: the AMX row's choices"),
+    # AVX-512 without BF16: bf16 is emulated as on AVX2, so fp32; layouts as the AMX row.
+    "avx512": CpuChoices("avx512", False, False, True, True, True, True, 1, False, "not measured: fp32 (bf16 is emulated), layouts of the AMX row"),
+    # AVX2 only (AMD EPYC, 2 cores, 2026-12-17): bf16 autocast 17x slower than fp32 in training
+    # (0.7 vs 11.9 samples/s); inference, fp32, 1 thread: channels-last for both families
+    # (F32 at 8 views 564 ms; 629 with NCHW 2-D convolutions, 662 with NCDHW 3-D ones);
+    # training stage 1 batch 8: 1411 ms channels-last, 1382 with NCHW 2-D convolutions (within
+    # the noise), stage 2 on the cache: 2913 vs 2918 ms: channels-last kept; the padded fusion
+    # 11-15 % faster than the unpadded one.
+    "avx2": CpuChoices("avx2", False, False, True, True, True, True, 8, False, "measured (AMD EPYC, AVX2, 2 cores)", bf16_slowdown=17.0),
+    # Anything else (no AVX2, other architectures): fp32, the layouts the code always used.
+    "default": CpuChoices("default", False, False, True, True, True, True, 1, False, "not measured: fp32, channels-last"),
+}
+
+_ISA_CAPS = {"avx2": "avx2", "avx512_core": "avx512", "avx512_core_vnni": "avx512", "avx512_core_bf16": "avx512_bf16"}
+_forced_precision: str | None = None
+
+
+def _capabilities() -> dict[str, Any]:
+    get = getattr(torch.cpu, "get_capabilities", None)
+    try:
+        return dict(get()) if get is not None else {}
+    except Exception:  # noqa: BLE001 (an unknown CPU reports nothing rather than failing a command)
+        return {}
+
+
+@lru_cache(maxsize=1)
+def detected_kind() -> str:
+    """The kind of this machine's CPU from its instruction sets (before ``P2V_CPU_KIND``)."""
+    caps = _capabilities()
+    if caps:
+        if caps.get("amx_bf16") and caps.get("avx512_bf16"):
+            kind = "amx"
+        elif caps.get("avx512_bf16"):
+            kind = "avx512_bf16"
+        elif caps.get("avx512_f"):
+            kind = "avx512"
+        elif caps.get("avx2") and caps.get("fma3"):
+            kind = "avx2"
+        else:
+            kind = "default"
+    else:  # an older torch: ATen's dispatch level
+        cap = torch.backends.cpu.get_cpu_capability()
+        kind = "amx" if "AMX" in cap else "avx512" if "AVX512" in cap else "avx2" if "AVX2" in cap else "default"
+    isa = (os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or "").lower()
+    capped = _ISA_CAPS.get(isa)
+    if capped is not None and KINDS.index(capped) > KINDS.index(kind):
+        kind = capped
+    return kind
+
+
+def cpu_kind() -> str:
+    """The CPU kind whose row of :data:`CHOICES` applies: ``P2V_CPU_KIND`` if set, else :func:`detected_kind`."""
+    forced = os.environ.get("P2V_CPU_KIND", "").strip().lower()
+    if forced:
+        if forced not in CHOICES:
+            from p2v.errors import P2VError
+
+            raise P2VError(f"P2V_CPU_KIND={forced!r} is not a CPU kind (choose from {', '.join(KINDS)})")
+        return forced
+    return detected_kind()
+
+
+def choices(device: str | torch.device | None = None) -> CpuChoices:
+    """The row of :data:`CHOICES` for this CPU (for a CUDA device: bf16 where the GPU has it, channels-last)."""
+    if device is not None and torch.device(device).type == "cuda":
+        bf16 = torch.cuda.is_bf16_supported()
+        return CpuChoices("cuda", bf16, bf16, True, True, True, True, 1, False, "GPU: bf16 where supported")
+    return CHOICES[cpu_kind()]
+
+
+def set_precision(precision: str | None) -> None:
+    """Process-wide precision override (``"auto"``/None: the table, ``"fp32"``, ``"bf16"``); what ``--precision`` sets."""
+    global _forced_precision
+    _forced_precision = None if precision in (None, "auto") else _check_precision(precision)
+
+
+def _check_precision(precision: str) -> str:
+    if precision not in PRECISIONS:
+        from p2v.errors import P2VError
+
+        raise P2VError(f"unknown precision {precision!r} (choose from {', '.join(PRECISIONS)})")
+    return precision
+
+
+def requested_precision(precision: str | bool | None = "auto") -> str:
+    """``"auto"``, ``"fp32"`` or ``"bf16"``: the argument (True = auto, False = fp32), else :func:`set_precision`, else ``P2V_PRECISION``."""
+    if precision is False:
+        return "fp32"
+    if precision not in (None, True, "auto"):
+        return _check_precision(str(precision))
+    if _forced_precision is not None:
+        return _forced_precision
+    env = os.environ.get("P2V_PRECISION", "").strip().lower()
+    return _check_precision(env) if env else "auto"
+
+
+def use_bf16(device: str | torch.device, precision: str | bool | None = "auto", training: bool = False) -> bool:
+    """Whether to run bf16 (autocast, and bf16 weights for inference) on ``device``.
+
+    ``precision``: ``"auto"`` (or True/None) takes the table's choice for the device, unless
+    :func:`set_precision` or ``P2V_PRECISION`` forces one; ``"fp32"`` (or False) and ``"bf16"``
+    force it. bf16 forced where the table measured it to be slower prints a warning once.
+    """
+    row = choices(device)
+    want = requested_precision(precision)
+    pays = row.bf16_training if training else row.bf16_inference
+    if want == "auto":
+        return pays
+    if want == "fp32":
+        return False
+    if not pays:
+        _warn_slow_bf16(row)
+    return True
+
+
+_warned: set[str] = set()
+
+
+def _warn_slow_bf16(row: CpuChoices) -> None:
+    if row.kind in _warned:
+        return
+    _warned.add(row.kind)
+    slow = f" (measured {row.bf16_slowdown:g}x slower than fp32)" if row.bf16_slowdown else ""
+    print(f"warning: bf16 forced on a CPU of kind {row.kind}, where bf16 does not pay{slow}; see docs/performance.md", file=sys.stderr)
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux, else what platform reports)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    name = _capabilities().get("cpu_name")
+    return str(name or platform.processor() or platform.machine())
+
+
+def describe(device: str | torch.device | None = None) -> dict[str, Any]:
+    """What every benchmark JSON records about the machine: CPU model, ISA, kind and its choices, cores, threads."""
+    caps = _capabilities()
+    isa = [k for k in ("avx2", "fma3", "avx512_f", "avx512_bf16", "avx512_vnni", "amx_tile", "amx_bf16") if caps.get(k)]
+    out: dict[str, Any] = {
+        "cpu_model": cpu_model(),
+        "cpu_kind": cpu_kind(),
+        "cpu_kind_detected": detected_kind(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "isa": isa,
+        "cpu_count": os.cpu_count(),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "choices": choices(device).to_dict(),
+    }
+    if device is not None and torch.device(device).type == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(torch.device(device))
+    return out
+
+
+__all__ = [
+    "CHOICES",
+    "KINDS",
+    "PRECISIONS",
+    "CpuChoices",
+    "choices",
+    "cpu_kind",
+    "cpu_model",
+    "describe",
+    "detected_kind",
+    "requested_precision",
+    "set_precision",
+    "use_bf16",
+]
