@@ -20,7 +20,7 @@ COMMANDS = [
     "p2v.commands.evaluate",  # eval
     "p2v.commands.check",  # check
     "p2v.commands.reconstruct",  # reconstruct
-    "calib.command",  # poses
+    "p2v.commands.poses",  # poses
     "p2v.commands.compare",  # compare
     "p2v.commands.demo",  # demo
 ]
