@@ -213,11 +213,20 @@ def reconstruct_calibrated(
 
 # ----------------------------------------------------------------------------- self-assessment
 
-AGREEMENT_THRESHOLD = 0.6
-"""A view whose silhouette IoU with the reconstruction's projection is below this is "not
-explained" (measured on the procedural benchmark: docs/results/self_assessment.json)."""
-MASK_LARGE_FRACTION = 0.6
-"""A mask covering more of its image than this probably kept the background (a table, a wall)."""
+AGREEMENT_THRESHOLD = 0.65
+"""Calibrated route: a view whose silhouette IoU with the reconstruction's projection through
+its camera is below this is "not explained". Measured (docs/results/self_assessment.json, 41
+unseen objects, bundled models, 4 views with true cameras): 3.7 % of clean views fall below
+it, 88 % of corrupted ones (a mask that keeps the table, an inflated or shifted mask, a wrong
+camera; the misses are mostly wrong cameras of objects that look alike from there)."""
+AGREEMENT_THRESHOLD_UNCALIBRATED = 0.5
+"""Uncalibrated route (each view under its best shape-prior pose): the network reconstructs
+the silhouette it is given and a pose is found for it, so a wrong mask is not seen here (the
+mask signals catch it); a low agreement marks a poor reconstruction (measured: 7 % of clean
+single views below it, their objects at ground-truth IoU 0.26 against 0.47 for the rest)."""
+MASK_LARGE_FRACTION = 0.5
+"""A mask covering more of its image than this probably kept the background (a table, a wall):
+no clean view of the benchmark covered more than 41 %, 61 % of the masks that kept the table did."""
 ASSESS_SIZE = 112
 """Side of the images the silhouettes are compared at (half the network input: 2–3 px a 32³ voxel)."""
 
@@ -232,8 +241,8 @@ def projected_silhouettes(occupancy: np.ndarray | torch.Tensor, placement: GridP
     without moving the outline. Grids of 32³ and coarser follow the "touch" rule
     (docs/conventions.md: up to half a voxel beyond the surface), so their points are moved
     half a voxel inwards and span the middle quarter of a voxel: the ground-truth voxels of the
-    bundled sample then match their renders' alpha at IoU 0.88–0.95 (0.66–0.79 for whole
-    voxel cubes).
+    bundled sample then match their renders' alpha at IoU 0.88–0.94 on average (0.66–0.79
+    for whole voxel cubes).
     """
     import torch.nn.functional as F
 
@@ -284,7 +293,7 @@ def assess_reconstruction(
     views: Sequence[dict[str, Any]],
     cameras=None,
     threshold: float = 0.3,
-    agreement_threshold: float = AGREEMENT_THRESHOLD,
+    agreement_threshold: float | None = None,
 ) -> dict[str, Any]:
     """How far the result can be trusted, per view: the mask's quality and whether the reconstruction explains it.
 
@@ -297,6 +306,8 @@ def assess_reconstruction(
         cameras: ``(V,)`` the cameras the calibrated route used, in the masks' pixels and the
             grid frame; None (the uncalibrated route): each view is compared under the best
             pose the shape prior finds for it (:func:`p2v.pose_prior.shape_poses`).
+        agreement_threshold: below it a view is not explained; default
+            :data:`AGREEMENT_THRESHOLD` with cameras, :data:`AGREEMENT_THRESHOLD_UNCALIBRATED` without.
 
     Returns:
         ``{"views": [...], "agreement_threshold", "pose", "mean_agreement", "warnings": [...],
@@ -305,6 +316,8 @@ def assess_reconstruction(
     import time
 
     t0 = time.perf_counter()
+    if agreement_threshold is None:
+        agreement_threshold = AGREEMENT_THRESHOLD if cameras is not None else AGREEMENT_THRESHOLD_UNCALIBRATED
     occ = np.asarray(probabilities) >= threshold
     warnings: list[str] = []
     pose = "the cameras used"
