@@ -34,6 +34,7 @@ def checkpoints(tmp_path_factory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("ckpt")
     p2v = build_model("F", 32)
     save_checkpoint(d / "p2v", p2v, {"route": "uncalibrated", "model_config": p2v.config.to_dict()})
-    lsm = LSMFusionNet(LSMConfig(encoder="resnet", fusion="mctx", grid_channels=8, unet3d_channels=(8, 16, 32)))
+    # The bundled calibrated model's inputs (silhouette hull, uncalibrated prior), so every path that runs it is exercised.
+    lsm = LSMFusionNet(LSMConfig(encoder="resnet", fusion="mctx", grid_channels=8, unet3d_channels=(8, 16, 32), hull_input=True, prior_input=True, hull_footprint=True))
     save_checkpoint(d / "lsm", lsm, {"route": "calibrated", "model_config": lsm.config.to_dict()})
     return {"uncalibrated": d / "p2v", "calibrated": d / "lsm"}

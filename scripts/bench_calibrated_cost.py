@@ -1,0 +1,107 @@
+"""Inference cost per view of calibrated checkpoints, measured interleaved in one run.
+
+Each ``LABEL=CHECKPOINT`` runs the calibrated route in its fast inference form on the same
+synthetic views (224², R2N2-like cameras around the object) at every view count, the
+checkpoints taking turns within each repetition so that a busy machine slows all alike.
+What a checkpoint needs is included in its time: the silhouettes' hull when it takes masks,
+and the uncalibrated reconstruction (the bundled Pix2Vox++/F) when it takes the prior.
+
+    python scripts/bench_calibrated_cost.py old=OLD_CHECKPOINT new=NEW_CHECKPOINT --out docs/results/bench_calibrated_cost.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _inputs(views: int):
+    from calib.cameras import r2n2_cameras
+
+    meta = np.array([[360.0 * i / views + 15, 27.0, 0.0, 0.8, 25.0] for i in range(views)])
+    cams = r2n2_cameras(meta, 224, 224)
+    g = torch.Generator().manual_seed(views)
+    images = torch.randn(1, views, 3, 224, 224, generator=g)
+    masks = torch.zeros(1, views, 1, 224, 224)
+    masks[..., 60:170, 70:160] = 1.0
+    return images, masks, cams
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("models", nargs="+", help="LABEL=CHECKPOINT")
+    ap.add_argument("--views", type=int, nargs="+", default=[1, 4, 8])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    from p2v.checkpoint import load_checkpoint, resolve_model
+    from p2v.io import write_json
+    from p2v.models.inference import inference_autocast, inference_model
+    from p2v.routes import UncalibratedPrior
+
+    prior = UncalibratedPrior()
+    nets = {}
+    for item in args.models:
+        label, _, spec = item.partition("=")
+        model, meta = load_checkpoint(resolve_model(spec, "calibrated"))
+        nets[label] = (inference_model(model), meta)
+    times: dict[str, dict[int, list[float]]] = {label: {v: [] for v in args.views} for label in nets}
+
+    def run(net, v: int) -> None:
+        images, masks, cams = _inputs(v)
+        cfg = net.config
+        extra = {}
+        with torch.inference_mode():
+            if getattr(cfg, "needs_masks", False):
+                extra["masks"] = masks
+            if getattr(cfg, "prior_input", False):
+                extra["prior"] = prior(images)
+            with inference_autocast(net, "cpu"):
+                net(images, cams.K[None].float(), cams.R[None].float(), cams.t[None].float(), cams.size[None].float(),
+                    torch.full((1, 3), -0.5), torch.ones(1), **extra)
+
+    for v in args.views:
+        for net, _ in nets.values():
+            run(net, v)  # warm-up
+    for _ in range(args.repeats):
+        for v in args.views:
+            for label, (net, _) in nets.items():
+                t0 = time.perf_counter()
+                run(net, v)
+                times[label][v].append(time.perf_counter() - t0)
+    result = {
+        "machine": {"cpu": platform.processor() or platform.machine(), "isa": torch.backends.cpu.get_cpu_capability(), "threads": args.threads},
+        "note": "median seconds per object over repeats, checkpoints interleaved; includes the hull and the Pix2Vox++ prior where the checkpoint takes them",
+        "models": {
+            label: {
+                "checkpoint": spec.partition("=")[2],
+                "model_config": nets[label][1]["model_config"],
+                "ms_per_object": {v: 1000 * float(np.median(t)) for v, t in times[label].items()},
+                "ms_per_view": {v: 1000 * float(np.median(t)) / v for v, t in times[label].items()},
+            }
+            for label, spec in zip(nets, args.models)
+        },
+    }
+    labels = list(nets)
+    if len(labels) >= 2:
+        a, b = labels[0], labels[-1]
+        result["ratio_last_over_first"] = {v: result["models"][b]["ms_per_object"][v] / result["models"][a]["ms_per_object"][v] for v in args.views}
+    write_json(Path(args.out), result)
+    for label in labels:
+        print(label, "  ".join(f"{v}v {result['models'][label]['ms_per_view'][v]:.1f} ms/view" for v in args.views))
+    if "ratio_last_over_first" in result:
+        print("ratio", "  ".join(f"{v}v {r:.2f}" for v, r in result["ratio_last_over_first"].items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
