@@ -72,12 +72,17 @@ def main(argv: list[str] | None = None) -> int:
     for v in args.views:
         for net, _ in nets.values():
             run(net, v)  # warm-up
+    prior_times: dict[int, list[float]] = {v: [] for v in args.views}
     for _ in range(args.repeats):
         for v in args.views:
             for label, (net, _) in nets.items():
                 t0 = time.perf_counter()
                 run(net, v)
                 times[label][v].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                prior(_inputs(v)[0])
+            prior_times[v].append(time.perf_counter() - t0)
     result = {
         "machine": {"cpu": platform.processor() or platform.machine(), "isa": torch.backends.cpu.get_cpu_capability(), "threads": args.threads},
         "note": "median seconds per object over repeats, checkpoints interleaved; includes the hull and the Pix2Vox++ prior where the checkpoint takes them",
@@ -91,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
             for label, spec in zip(nets, args.models)
         },
     }
+    # The prior is the uncalibrated route's own reconstruction: a command that also reports the
+    # uncalibrated result (p2v compare, --poses shape) has it already.
+    result["prior_ms_per_object"] = {v: 1000 * float(np.median(t)) for v, t in prior_times.items()}
     labels = list(nets)
     if len(labels) >= 2:
         a, b = labels[0], labels[-1]
@@ -98,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     write_json(Path(args.out), result)
     for label in labels:
         print(label, "  ".join(f"{v}v {result['models'][label]['ms_per_view'][v]:.1f} ms/view" for v in args.views))
+    print("prior alone", "  ".join(f"{v}v {ms / v:.1f} ms/view" for v, ms in result["prior_ms_per_object"].items()))
     if "ratio_last_over_first" in result:
         print("ratio", "  ".join(f"{v}v {r:.2f}" for v, r in result["ratio_last_over_first"].items()))
     return 0
