@@ -639,7 +639,9 @@ class _Run:
             self.report["similarity_colmap_to_grid"] = choice.sim.matrix().tolist()
         keep = choice.keep
         sel = torch.tensor(keep)
-        rec = self._calibrated(images[sel], choice.cameras, masks[sel], prior=uncal.probabilities)
+        # The uncalibrated result is a prior only where the cameras are in its canonical frame (not COLMAP alone, not coherence).
+        prior = uncal.probabilities if getattr(choice, "frame", "object") == "object" else None
+        rec = self._calibrated(images[sel], choice.cameras, masks[sel], prior=prior)
         names = self.views.names
         self.report.update(route="calibrated", poses=choice.branch, pose_reason=reason, views_used=[names[i] for i in keep], dropped=[n for i, n in enumerate(names) if i not in keep])
         sub = {"views": [info["views"][i] for i in keep]}
