@@ -127,6 +127,10 @@ class ColmapOptions:
             first, the worst views of broken pairs) are de-registered (reported in
             ``report["check"]["rejected"]``).
         num_threads: −1 for all cores. seed: COLMAP's random seed (for repeatable runs).
+        extraction_memory_mb: SIFT extraction runs one image per thread, each needing about
+            80 bytes per pixel of its first octave (measured: 540 MB for a 1600 × 1200 copy
+            upsampled once); fewer threads extract where ``num_threads`` of them would need
+            more than this (0: no limit). ``report["extraction_threads"]`` says how many ran.
         keep_database: also write COLMAP's ``database.db`` into the output folder.
         verbose: let COLMAP log to stderr; None (default): the process-wide setting of
             :func:`set_colmap_log` (``p2v --verbose``), quiet unless turned on.
@@ -167,6 +171,7 @@ class ColmapOptions:
     check_pair_min_inliers: int = 30
     check_max_error_px: float = 2.0
     num_threads: int = -1
+    extraction_memory_mb: int = 1024
     seed: int = 0
     keep_database: bool = False
     verbose: bool | None = None
@@ -179,7 +184,8 @@ class PoseResult:
     Attributes:
         cameras: cameras of the registered images ``(V,)``, in input order, in the SfM
             world (known up to a similarity: see :mod:`calib.align`).
-        registered: names of the registered images (input order); dropped: the others.
+        registered: file names of the registered images (input order, the images' own names:
+            ``photo.jpg``, where COLMAP's model calls its copy ``photo.png``); dropped: the others.
         report: the dict written to ``report.json``.
         reconstruction: the ``pycolmap.Reconstruction``.
         points: sparse 3D points ``(P, 3)`` float64, SfM world.
@@ -335,8 +341,22 @@ def _known_camera(options: ColmapOptions, size: tuple[int, int], image_size: tup
     return "PINHOLE", f"{fx!r},{fy!r},{cx!r},{cy!r}"
 
 
-def _extract_features(db_path: Path, work: Path, names: list[str], known: tuple[str, str] | None, has_masks: bool, size: tuple[int, int], options: ColmapOptions) -> None:
-    """SIFT features of ``work/images`` into a new database, one shared camera."""
+SIFT_BYTES_PER_PIXEL = 80
+"""Resident memory of SIFT extraction per pixel of an image's first octave (measured, 1024–1600 px copies)."""
+
+
+def _extraction_threads(size: tuple[int, int], options: ColmapOptions) -> int:
+    """Threads for SIFT extraction: ``num_threads``, fewer where that many images at once exceed ``extraction_memory_mb``."""
+    threads = options.num_threads if options.num_threads > 0 else (os.cpu_count() or 1)
+    if options.extraction_memory_mb <= 0:
+        return threads
+    upsample = 4.0 ** max(0, -options.first_octave)
+    per_image_mb = SIFT_BYTES_PER_PIXEL * size[0] * size[1] * upsample / 2**20
+    return max(1, min(threads, int(options.extraction_memory_mb // max(per_image_mb, 1e-9))))
+
+
+def _extract_features(db_path: Path, work: Path, names: list[str], known: tuple[str, str] | None, has_masks: bool, size: tuple[int, int], options: ColmapOptions) -> int:
+    """SIFT features of ``work/images`` into a new database, one shared camera; returns the threads used."""
     import pycolmap
 
     reader = pycolmap.ImageReaderOptions()
@@ -344,7 +364,8 @@ def _extract_features(db_path: Path, work: Path, names: list[str], known: tuple[
     if has_masks:
         reader.mask_path = str(work / "masks")
     extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = options.num_threads
+    threads = _extraction_threads(size, options)
+    extraction.num_threads = threads
     extraction.max_image_size = max(size)
     sift = extraction.sift
     sift.max_num_features = options.max_num_features
@@ -354,6 +375,7 @@ def _extract_features(db_path: Path, work: Path, names: list[str], known: tuple[
     sift.first_octave = options.first_octave
     pycolmap.extract_features(db_path, work / "images", image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    return threads
 
 
 def _match_features(db_path: Path, options: ColmapOptions) -> None:
@@ -720,7 +742,7 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
         db_path = work / "database.db"
         known = _known_camera(options, size, original)
         mark = phase("prepare", *mark)
-        _extract_features(db_path, work, names, known, has_masks, size, options)
+        extraction_threads = _extract_features(db_path, work, names, known, has_masks, size, options)
         mark = phase("extract", *mark)
         _match_features(db_path, options)
         mark = phase("match", *mark)
@@ -735,6 +757,7 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
             "images": names,
             "image_size": list(original),
             "colmap_image_size": list(size),
+            "extraction_threads": extraction_threads,
             "masks": has_masks,
             "mask_source": mask_source,
             "camera": known[0] if known else options.camera_model,
@@ -761,11 +784,16 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
         cams = cams[torch.tensor(order, dtype=torch.long)]
         reg_names = [reg_names[i] for i in order]
         dropped = [n for n in names if n not in reg_names]
+        # COLMAP's names are the copies' (<stem>.png); callers match the images' own names.
+        own = {n: Path(name_to_path[n]).name for n in names}
+        reg_paths = [name_to_path[n] for n in reg_names]
+        reg_names, dropped = [own[n] for n in reg_names], [own[n] for n in dropped]
         points = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
         cam = next(iter(rec.cameras.values()))
         report.update(
             registered=reg_names,
             dropped=dropped,
+            **({"colmap_names": {own[n]: n for n in names}} if any(own[n] != n for n in names) else {}),
             num_registered=len(reg_names),
             num_points=int(rec.num_points3D()),
             mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
@@ -794,5 +822,5 @@ def estimate_poses(images: Sequence[str | os.PathLike], out_dir: str | os.PathLi
                 raise
             written = out_dir
         report["seconds"] = time.perf_counter() - t0
-    return PoseResult(cams.to(torch.float32), reg_names, dropped, report, rec, points, written, [name_to_path[n] for n in reg_names])
+    return PoseResult(cams.to(torch.float32), reg_names, dropped, report, rec, points, written, reg_paths)
 

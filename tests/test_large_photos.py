@@ -147,3 +147,44 @@ def test_reconstruction_matches_the_hand_downscaled_photos(photos):
     ph = reconstruct_uncalibrated(net, xh).probabilities
     assert (pb >= 0.3).sum() > 500  # a car, not an empty grid
     assert float(iou(torch.from_numpy(pb), torch.from_numpy(ph >= 0.3), [0.3])) >= 0.95
+
+
+def test_colmap_on_jpeg_photos_with_mask_files(tmp_path):
+    """12 views of a procedural car as 1536² JPEGs on a uniform background, with mask files:
+    COLMAP on 768² copies, features inside the masks, cameras scaled back to 1536² (0.05° measured)."""
+    pytest.importorskip("pycolmap")
+    from test_calib import render_views
+
+    from calib.align import align_cameras
+    from calib.colmap import ColmapOptions, estimate_poses
+
+    _, images, gt = render_views(tmp_path, "car", 4)
+    (tmp_path / "jpg").mkdir()
+    (tmp_path / "masks").mkdir()
+    for v, im in enumerate(images):
+        bg = Image.new("RGBA", (512, 512), (235, 232, 228, 255))
+        bg.alpha_composite(Image.fromarray(im))
+        bg.convert("RGB").resize((1536, 1536), Image.Resampling.BICUBIC).save(tmp_path / "jpg" / f"{v:02d}.jpg", quality=92)
+        Image.fromarray(((im[..., 3] >= 128) * 255).astype(np.uint8)).save(tmp_path / "masks" / f"{v:02d}.png")  # 512²: resized
+    res = estimate_poses(sorted((tmp_path / "jpg").glob("*.jpg")), tmp_path / "out", ColmapOptions(num_threads=1, max_image_size=768, masks_dir=str(tmp_path / "masks")))
+    assert res.registered == [f"{v:02d}.jpg" for v in range(12)]  # the photos' own names, not COLMAP's 00.png
+    rep = res.report
+    assert rep["image_size"] == [1536, 1536] and rep["colmap_image_size"] == [768, 768] and rep["mask_source"] == "file"
+    assert res.cameras.size[0].tolist() == [1536, 1536]
+    _, _, err = align_cameras(res.cameras.to(torch.float64), gt.resized(1536, 1536).to(torch.float64))
+    assert err["median_rotation_deg"] < 0.5 and err["median_focal_pct"] < 2.0, err
+    from calib.conversions import read_cameras_json
+
+    written, names = read_cameras_json(tmp_path / "out" / "cameras.json")
+    assert names == res.registered and written.size[0].tolist() == [1536, 1536]
+
+
+def test_sift_threads_bounded_by_memory_for_large_copies():
+    """One 1600 × 1200 copy upsampled once needs ~590 MB in SIFT: one at a time within 1 GB; small images keep every thread."""
+    from calib.colmap import ColmapOptions, _extraction_threads
+
+    assert _extraction_threads((1600, 1200), ColmapOptions(num_threads=16)) == 1
+    assert _extraction_threads((1024, 768), ColmapOptions(num_threads=16)) == 4
+    assert _extraction_threads((137, 137), ColmapOptions(num_threads=16)) == 16
+    assert _extraction_threads((1600, 1200), ColmapOptions(num_threads=16, extraction_memory_mb=0)) == 16
+    assert _extraction_threads((1600, 1200), ColmapOptions(num_threads=16, first_octave=0)) == 6
