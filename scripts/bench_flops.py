@@ -11,12 +11,15 @@ counted, so the counts are lower bounds), per sample and per top-level module:
   fusion (+ refiner) on decoded contexts, 1…``--max-views`` views;
 * ``calibrated``: LSM-Ctx-Fusion at the bundled size, 1…4 views, the whole network trains.
 
-With ``--time-steps N`` (0: counts only) it also times N steps of each setting (bf16 autocast
-as ``p2v train``, synthetic batches, after one warm-up step) and reports the achieved
-GFLOP/s, the samples/s, and the GFLOP/s a ``--target`` of samples/s would need: a target far
-above the achieved rate times the machine's headroom cannot be met by removing waste.
+With ``--time-steps N`` (0: counts only) it also times N steps of each setting (dtype and
+layouts as ``p2v train`` chooses them on this CPU, :mod:`p2v.cpu`; ``--precision`` overrides;
+synthetic batches, after one warm-up step) and reports the achieved GFLOP/s, the samples/s,
+and the GFLOP/s a ``--target`` of samples/s would need, beside the machine's measured peak
+for convolutions (``peak``: the best GFLOP/s of a large 3×3 Conv2d and a 3×3×3 Conv3d, forward
+and backward, in the same dtype and layout): a target far above the achieved rate times the
+machine's headroom cannot be met by removing waste.
 
-    python scripts/bench_flops.py --time-steps 3 --threads 1 --out docs/results/bench_flops.json
+    python scripts/bench_flops.py --time-steps 3 --threads 1     # docs/results/bench_flops_<cpu kind>.json
 """
 
 from __future__ import annotations
@@ -36,9 +39,54 @@ from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchlib import load
+from benchlib import load, machine
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "p2v" / "weights"
+
+
+def training_layout() -> tuple[bool, bool]:
+    """Channels-last of the 2-D and the 3-D convolutions, as ``p2v train`` chooses them here (:mod:`p2v.cpu`)."""
+    from p2v.cpu import choices
+
+    row = choices("cpu")
+    return row.channels_last_2d_training, row.channels_last_3d_training
+
+
+def peak(use_bf16: bool, repeats: int = 3) -> dict[str, Any]:
+    """GFLOP/s of forward + backward of two large convolutions in the training dtype and layout:
+    a 3×3 Conv2d 64 -> 64 on 8 × 56² (the ResNet's layer1) and a 3×3×3 Conv3d 32 -> 32 on 4 × 32³."""
+    from p2v.train import autocast
+
+    cl2d, cl3d = training_layout()
+    out: dict[str, Any] = {}
+    cases = {
+        "conv2d_64x64_3x3_56": (torch.nn.Conv2d(64, 64, 3, padding=1), (8, 64, 56, 56), torch.channels_last if cl2d else None),
+        "conv3d_32x32_3x3x3_32": (torch.nn.Conv3d(32, 32, 3, padding=1), (4, 32, 32, 32, 32), torch.channels_last_3d if cl3d else None),
+    }
+    device = torch.device("cpu")
+    for name, (conv, shape, fmt) in cases.items():
+        x = torch.randn(*shape)
+        if fmt is not None:
+            conv = conv.to(memory_format=fmt)
+            x = x.contiguous(memory_format=fmt)
+        x.requires_grad_(True)
+
+        def step(conv: torch.nn.Module = conv, x: torch.Tensor = x) -> None:
+            with autocast(device, use_bf16):
+                y = conv(x)
+            y.float().sum().backward()
+
+        with FlopCounterMode(display=False) as counter:
+            step()
+        flops = counter.get_total_flops()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            step()
+            times.append(time.perf_counter() - t0)
+        out[name] = {"gflop": flops / 1e9, "gflop_per_s": flops / 1e9 / min(times), "channels_last": fmt is not None}
+    out["gflop_per_s"] = max(v["gflop_per_s"] for v in out.values() if isinstance(v, dict))
+    return out
 
 
 def model_config(name: str) -> dict[str, Any]:
@@ -52,7 +100,7 @@ def uncalibrated_setting(stage: str, batch_size: int, views: int) -> tuple[torch
     from p2v.train import Stage, set_stage_mode, to_channels_last
 
     route = get_route("uncalibrated")
-    model = to_channels_last(route.build(model_config("pix2voxpp-F-32")))  # as p2v train
+    model = to_channels_last(route.build(model_config("pix2voxpp-F-32")), *training_layout())  # as p2v train
     g = torch.Generator().manual_seed(0)
     voxels = (torch.rand(batch_size, 32, 32, 32, generator=g) < 0.2).float()
     if stage == "single-view":
@@ -73,7 +121,7 @@ def calibrated_setting(batch_size: int, views: int) -> tuple[torch.nn.Module, Ca
 
     route = get_route("calibrated")
     cfg = model_config("lsm-ctx-fusion-32")
-    model = to_channels_last(route.build(cfg)).train()
+    model = to_channels_last(route.build(cfg), *training_layout()).train()
     size = cfg["image_size"]
     g = torch.Generator().manual_seed(0)
     meta = np.array([[(37 + 71 * i) % 360, 25 + 4 * (i % 2), 0.0, 0.8, 25.0] for i in range(batch_size * views)])
@@ -114,7 +162,7 @@ def time_steps(model: torch.nn.Module, loss_fn: Callable[[], torch.Tensor], step
     from p2v.train import autocast, bf16_supported
 
     device = torch.device("cpu")
-    use_bf16 = bf16_supported(device)
+    use_bf16 = bf16_supported(device, training=True)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     times = []
     for i in range(steps + 1):
@@ -144,11 +192,18 @@ def main() -> int:
         metavar=("F1", "F2", "CAL"),
         help="samples/s targets of stage 1, stage 2 and the calibrated route (default: %(default)s)",
     )
-    ap.add_argument("--out", required=True, help="JSON file")
+    ap.add_argument("--out", default=None, help="JSON file (default: docs/results/bench_flops_<cpu kind>.json)")
+    ap.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto", help="timed steps' dtype (auto: p2v.cpu's choice)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    from p2v.cpu import cpu_kind, set_precision
+    from p2v.train import bf16_supported
+
+    set_precision(args.precision)
+    if args.out is None:
+        args.out = str(Path(__file__).resolve().parents[1] / "docs" / "results" / f"bench_flops_{cpu_kind()}.json")
 
     settings: list[tuple[str, int, float, Callable[[], tuple[torch.nn.Module, Callable[[], torch.Tensor]]]]] = [
         ("F stage 1", 1, args.target[0], lambda: uncalibrated_setting("single-view", args.batch_size, 1))
@@ -163,10 +218,16 @@ def main() -> int:
         "torch": torch.__version__,
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "batch_size": args.batch_size,
+        "machine": machine("cpu"),
+        "precision": args.precision,
+        "training_layout_channels_last_2d_3d": list(training_layout()),
         "load_before": load(),
         "note": "conv/matmul FLOPs of forward + backward per training sample (lower bounds: grid_sample and element-wise ops are not counted)",
         "settings": [],
     }
+    if args.time_steps:
+        result["peak"] = peak(bf16_supported(torch.device("cpu"), training=True))
+        print(f"peak convolution GFLOP/s (forward + backward): {result['peak']['gflop_per_s']:.1f}", flush=True)
     for name, views, target, make in settings:
         model, loss_fn = make()
         row: dict[str, Any] = {"setting": name, "views": views, **count(model, loss_fn, args.batch_size)}
@@ -176,6 +237,7 @@ def main() -> int:
             row.update(time_steps(model, loss_fn, args.time_steps, args.batch_size))
             row["achieved_gflop_per_s"] = row["samples_per_s"] * row["gflop_per_sample"]
             row["target_over_achieved"] = target / row["samples_per_s"]
+            row["achieved_over_peak"] = row["achieved_gflop_per_s"] / result["peak"]["gflop_per_s"]
         result["settings"].append(row)
         print(
             f"{name:<18} views {views}: {row['gflop_per_sample']:7.2f} GFLOP/sample"

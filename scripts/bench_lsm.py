@@ -17,14 +17,29 @@ Writes ``OUT/bench_lsm.json`` and ``OUT/bench_lsm.png``.
 
     python scripts/bench_lsm.py --data data/r2n2 --runs runs/lsm --out runs/lsm --train \\
         --epochs 8 --steps-per-epoch 30 --colmap-per-category 2
+
+``--speed`` instead times the calibrated route alone (no data, no runs): the bundled
+LSM-Ctx-Fusion configuration (random weights; ``--model`` for a checkpoint's) at 1/4/8 views
+(disc silhouettes where the model takes them), the inference fast path as ``p2v reconstruct``
+runs it (``p2v.models.inference`` with this CPU's choices, :mod:`p2v.cpu`) against the model
+as it is (``eager``: fp32, eager, NCHW, views in one batch, ``p2v reconstruct --no-fast``'s
+path) and, for models without silhouette inputs, a naive reference (``loop``: the same with a
+Python loop over views through encoder, unprojection and per-view 3-D block), interleaved, in
+ms per view; it writes ``docs/results/bench_lsm_speed_<cpu kind>.json`` (a minute or two)::
+
+    python scripts/bench_lsm.py --speed [--threads 2] [--precision auto]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench.py, benchlib.py
+sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 FUSIONS = {"gru": "LSM-GRU", "avg": "LSM-avg", "mctx": "LSM-Ctx-Fusion"}
 
@@ -58,15 +73,113 @@ def train_config(args: argparse.Namespace, fusion: str):
     )
 
 
+def speed(args: argparse.Namespace) -> None:
+    """``--speed``: ms per view of the calibrated route, fast path against the naive reference."""
+    import torch
+    from bench import agreement, lsm_inputs, naive_lsm_forward, summary
+    from benchlib import CLOCKS, machine
+
+    from lsm_fusion import LSMConfig, LSMFusionNet
+    from p2v.cpu import cpu_kind, use_bf16
+    from p2v.io import write_json
+    from p2v.models.inference import inference_autocast, inference_model
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    clock = CLOCKS[args.clock]
+    if args.clock == "thread" and torch.get_num_threads() != 1:
+        raise SystemExit("--clock thread measures one thread's CPU time: use it with --threads 1")
+    device = torch.device("cpu")
+    torch.manual_seed(0)
+    if args.model:
+        from p2v.checkpoint import load_checkpoint
+
+        model, _ = load_checkpoint(args.model)
+        label = str(args.model)
+    else:
+        cfg = json.loads((Path(__file__).resolve().parents[1] / "p2v" / "weights" / "lsm-ctx-fusion-32.json").read_text())["model_config"]
+        model = LSMFusionNet(LSMConfig.from_dict(cfg))
+        label = "the bundled LSM-Ctx-Fusion configuration, random weights"
+    model = model.eval()
+    needs_masks = bool(getattr(model.config, "needs_masks", False))
+    bf16 = use_bf16(device, args.precision)
+    fast = inference_model(model, device, "bf16" if bf16 else "fp32")
+    out_path = Path(args.speed_out or Path(__file__).resolve().parents[1] / "docs" / "results" / f"bench_lsm_speed_{cpu_kind()}.json")
+    result: dict = {
+        "machine": machine(device),
+        "model": label,
+        "model_config": model.config.to_dict(),
+        "precision": args.precision,
+        "bf16": bf16,
+        "clock": args.clock,
+        "fast_path": "p2v.models.inference.inference_model (p2v reconstruct's), this CPU's choices (p2v.cpu)",
+        "reference": {
+            "eager": "the model as it is: fp32, eager, NCHW, views in one batch (torch.no_grad)",
+            "loop": "fp32 eager NCHW, a Python loop over views through encoder, unprojection and per-view 3-D block"
+            + (" (not for models with silhouette inputs)" if needs_masks else ""),
+        },
+        "views": {},
+    }
+    for v in args.speed_views:
+        inputs = lsm_inputs(v, device)
+        kw: dict = {}
+        if needs_masks:
+            yy, xx = torch.meshgrid(torch.arange(224.0), torch.arange(224.0), indexing="ij")
+            disc = (((yy - 111.5) ** 2 + (xx - 111.5) ** 2) < 75.0**2).float()
+            kw["masks"] = disc.expand(1, v, 1, 224, 224).contiguous()
+
+        def eager(inputs: tuple = inputs, kw: dict = kw) -> torch.Tensor:
+            with torch.no_grad():
+                return model(*inputs, **kw).volume
+
+        def fst(inputs: tuple = inputs, kw: dict = kw) -> torch.Tensor:
+            with torch.inference_mode(), inference_autocast(fast, device):
+                return fast(*inputs, **kw).volume
+
+        fns = {"eager": eager, "fast": fst}
+        if not needs_masks:
+            fns["loop"] = lambda inputs=inputs: naive_lsm_forward(model, *inputs)
+        for fn in fns.values():  # warm-up
+            with torch.no_grad():
+                fn()
+        times: dict[str, list[float]] = {k: [] for k in fns}
+        for _ in range(args.repeats):
+            for name, fn in fns.items():
+                t0 = clock()
+                with torch.no_grad():
+                    fn()
+                times[name].append((clock() - t0) * 1000)
+        e = {k: summary(t) for k, t in times.items()}
+        for k in times:
+            e[k]["median_ms_per_view"] = e[k]["median_ms"] / v
+        for k in times:
+            if k != "fast":
+                e[f"speedup_vs_{k}"] = e[k]["median_ms"] / e["fast"]["median_ms"]
+        e["fast_vs_fp32"] = agreement(eager(), fst())
+        result["views"][str(v)] = e
+        refs = "  ".join(f"{k} {e[k]['median_ms_per_view']:.1f} ms/view (x{e[f'speedup_vs_{k}']:.2f})" for k in times if k != "fast")
+        print(f"calibrated {v} views: fast {e['fast']['median_ms_per_view']:.1f} ms/view;  {refs}", flush=True)
+        write_json(out_path, result)
+    print(f"wrote {out_path}")
+
+
 def per_views(summary: dict, views: list[int], key: str = "iou@0.3") -> dict[str, float]:
     return {str(n): summary["results"][str(n)]["mean_over_samples"][key] for n in views}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True, help="procedural r2n2 data root (with ShapeNetRenderingHR for COLMAP)")
-    ap.add_argument("--runs", required=True, help="folder with (or for) the gru/avg/mctx training runs")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--data", help="procedural r2n2 data root (with ShapeNetRenderingHR for COLMAP); required without --speed")
+    ap.add_argument("--runs", help="folder with (or for) the gru/avg/mctx training runs; required without --speed")
+    ap.add_argument("--out", help="output folder; required without --speed")
+    ap.add_argument("--speed", action="store_true", help="only time the calibrated route: fast path vs naive reference, ms per view")
+    ap.add_argument("--speed-views", type=int, nargs="+", default=[1, 4, 8])
+    ap.add_argument("--speed-out", help="--speed: JSON file (default docs/results/bench_lsm_speed_<cpu kind>.json)")
+    ap.add_argument("--repeats", type=int, default=5, help="--speed: timed runs of each path per view count")
+    ap.add_argument("--threads", type=int, default=0, help="--speed: torch threads (0: torch's default)")
+    ap.add_argument("--clock", choices=["wall", "thread"], default="wall", help="--speed: wall, or CPU time of the thread (with --threads 1)")
+    ap.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto", help="--speed: the fast path's dtype (auto: p2v.cpu's)")
+    ap.add_argument("--model", help="--speed: a calibrated checkpoint instead of the bundled configuration with random weights")
     ap.add_argument("--train", action="store_true", help="train the three fusions first (resumes finished/partial runs)")
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=False, help="bf16 autocast in training (the recorded runs: fp32)")
@@ -82,6 +195,11 @@ def main() -> None:
     ap.add_argument("--uncalibrated-model", help="Pix2Vox++ checkpoint (default: the bundled Pix2Vox++/F 32³)")
     ap.add_argument("--colmap-per-category", type=int, default=2, help="objects per category for the COLMAP rows (0: skip)")
     args = ap.parse_args()
+    if args.speed:
+        speed(args)
+        return
+    if not (args.data and args.runs and args.out):
+        ap.error("--data, --runs and --out are required (or --speed)")
 
     from p2v.checkpoint import load_checkpoint, read_metadata, resolve_model
     from p2v.compare import CompareConfig, compare

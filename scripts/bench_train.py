@@ -7,7 +7,11 @@
    timed interleaved step by step in one process:
 
    * ``reference``: the official code's way: fp32, eager, NCHW, a Python loop over views.
-   * ``fp32``: views folded into the batch, channels-last, fp32 (``p2v train --no-bf16``).
+   * ``auto``: what ``p2v train`` does on this CPU (:mod:`p2v.cpu`'s row: bf16 where it pays,
+     channels-last per convolution family; the multi-view stage on the stage-2 cache).
+   * ``fp32``: views folded into the batch, channels-last, fp32 (``p2v train --precision fp32``).
+   * ``fp32_cl3d``, ``fp32_nchw``: fp32 with the 2-D convolutions in NCHW (3-D ones
+     channels-last), and with both in NCHW: the layout choices of the table, measured.
    * ``bf16_all``: plus bf16 autocast everywhere: what :func:`p2v.train.train` does by
      default on a CPU with AVX-512/AMX (or a GPU).
    * ``bf16_encoder``: plus bf16 autocast on the 2-D encoder only (its output is cast back
@@ -15,7 +19,9 @@
    * ``bf16_frozen``: multi-view stage only: bf16 autocast on the frozen encoder + decoder
      (they take no gradient there, so only their forward runs).
 
-   Synthetic batches (random images and voxels) isolate the model from the loader.
+   Synthetic batches (random images and voxels) isolate the model from the loader. Where the
+   table says bf16 does not pay (AVX2: 17x slower), the bf16 variants are left out of the
+   defaults (named with ``--variants`` they run). Each stage reports its fastest setting.
 2. Data loader: samples/s of the real R2N2 training split (``--data``) through the
    project's augmentation, image cache and DataLoader, with 1 and 2 workers, for 1 and 5
    views per sample: a cold epoch, a second epoch the way :func:`p2v.train.train` makes it
@@ -25,7 +31,8 @@
    each in a fresh subprocess (peak RSS: ``VmHWM``), beside the paper's 2,227 MB and
    3,997 MB.
 
-    python scripts/bench_train.py --data data/r2n2 --out bench_train.json
+    python scripts/bench_train.py --data data/r2n2           # docs/results/bench_train_<cpu kind>.json
+    python scripts/bench_train.py --skip loader rss --batch-size 16   # training rates only, a few minutes
 """
 
 from __future__ import annotations
@@ -48,7 +55,7 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from benchlib import CLOCKS, load, set_threads_and_clock
+from benchlib import CLOCKS, load, machine, set_threads_and_clock
 from torch import Tensor, nn
 
 PAPER_MEMORY_MB = {"F": 2227, "A": 3997}
@@ -91,7 +98,8 @@ class Variant:
 
     Attributes:
         name: label in the output.
-        channels_last: channels-last weights (and so activations), as ``TrainConfig.channels_last``.
+        channels_last: channels-last weights (and so activations) of the 2-D convolutions (and
+            of the 3-D ones unless ``channels_last_3d`` says otherwise), as ``TrainConfig.channels_last``.
         bf16: ``"none"``, ``"all"`` (autocast around the whole step's forward, as
             ``TrainConfig.bf16``), ``"encoder"`` (autocast inside the 2-D encoder only) or
             ``"frozen"`` (autocast inside the encoder and decoder, for a stage that freezes them).
@@ -104,6 +112,7 @@ class Variant:
 
     name: str
     channels_last: bool = True
+    channels_last_3d: bool | None = None  # None: as channels_last
     bf16: str = "none"
     loop_views: bool = False
     fused_adam: bool = False
@@ -113,6 +122,9 @@ class Variant:
 VARIANTS = {
     "reference": Variant("reference", channels_last=False, loop_views=True),
     "fp32": Variant("fp32"),
+    "fp32_cl3d": Variant("fp32_cl3d", channels_last=False, channels_last_3d=True),
+    "fp32_nchw": Variant("fp32_nchw", channels_last=False),
+    "fp32_cached": Variant("fp32_cached", cached=True),
     "bf16_all": Variant("bf16_all", bf16="all"),
     "bf16_encoder": Variant("bf16_encoder", bf16="encoder"),
     "bf16_frozen": Variant("bf16_frozen", bf16="frozen"),
@@ -120,6 +132,18 @@ VARIANTS = {
     "bf16_frozen_fused_adam": Variant("bf16_frozen_fused_adam", bf16="frozen", fused_adam=True),
     "bf16_cached": Variant("bf16_cached", bf16="all", cached=True),
 }
+
+
+def auto_variant(stage_name: str) -> Variant:
+    """What ``p2v train`` runs in this stage on this CPU (:mod:`p2v.cpu`): the multi-view stage on the cache."""
+    from p2v.cpu import choices, use_bf16
+
+    row = choices("cuda" if torch.cuda.is_available() else "cpu")
+    bf16 = "all" if use_bf16("cuda" if torch.cuda.is_available() else "cpu", training=True) else "none"
+    return Variant("auto", row.channels_last_2d_training, row.channels_last_3d_training, bf16, cached=stage_name == "multi-view")
+
+
+VARIANTS["auto"] = Variant("auto")  # replaced per stage by auto_variant()
 
 
 def _autocast_forward(forward: Callable[..., Any], device_type: str, *args: Any, **kwargs: Any) -> Any:
@@ -147,8 +171,8 @@ def build(variant: Variant, resolution: int, model_variant: str, device: torch.d
 
     torch.manual_seed(seed)
     model = build_model(model_variant, resolution).to(device)
-    if variant.channels_last:
-        to_channels_last(model)
+    cl3d = variant.channels_last if variant.channels_last_3d is None else variant.channels_last_3d
+    to_channels_last(model, variant.channels_last, cl3d)
     if variant.bf16 == "encoder":
         autocast_submodule(model.encoder, device.type)
     elif variant.bf16 == "frozen":
@@ -182,6 +206,8 @@ class Trainer:
         from p2v.routes import get_route
         from p2v.train import Stage, set_stage_mode
 
+        if variant.name == "auto":
+            variant = auto_variant(stage_name)
         self.variant = variant
         self.device = device
         self.route = get_route("uncalibrated")
@@ -198,7 +224,7 @@ class Trainer:
 
         if self.variant.cached:
             if getattr(self, "_context", None) is None:  # decoded once, as the cache is built once per stage
-                with torch.inference_mode(), autocast(self.device, True):
+                with torch.inference_mode(), autocast(self.device, self.variant.bf16 != "none"):
                     b, v = batch["images"].shape[:2]
                     self._context = self.model.encode_decode(batch["images"].flatten(0, 1))[1].float().unflatten(0, (b, v)).half()
             batch = {"context": self._context.float(), "voxels": batch["voxels"]}  # read back per step, as CachedViews does
@@ -248,6 +274,7 @@ def bench_throughput(
             times[v].append(CLOCK() - t0)
             views_seen[v] += views
     out: dict[str, Any] = {"batch_size": batch_size, "views_per_step": list(cycle), "timed_steps": n}
+    out["auto_variant"] = vars(auto_variant(stage_name))
     for v in variants:
         ts = times[v]
         out[v] = {
@@ -257,6 +284,9 @@ def bench_throughput(
             "step_s_max": max(ts),
             "images_per_s": batch_size * views_seen[v] / sum(ts),
         }
+    candidates = [v for v in variants if v != "reference"]
+    if candidates:
+        out["fastest"] = max(candidates, key=lambda v: out[v]["samples_per_s"])
     ref = out.get("reference", {}).get("samples_per_s")
     for v in variants:
         if ref:
@@ -423,22 +453,22 @@ def bench_rss(variants: list[str], model_variants: list[str], resolution: int) -
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="bench_train.json", help="JSON file to write")
+    ap.add_argument("--out", default=None, help="JSON file to write (default: docs/results/bench_train_<cpu kind>.json)")
     ap.add_argument("--data", default=None, help="R2N2-layout data root for the loader benchmark (train split); omitted: no loader rows")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--steps", type=int, default=3, help="timed single-view steps per variant")
     ap.add_argument("--cycles", type=int, default=1, help="timed multi-view cycles (of 1..max-views views, one step each) per variant")
     ap.add_argument("--max-views", type=int, default=5, help="multi-view stage: 1..max-views views per batch (p2v train's default 5)")
-    single = ["reference", "fp32", "bf16_all", "bf16_encoder"]
-    multi = ["reference", "fp32", "bf16_all", "bf16_frozen", "bf16_cached"]
-    ap.add_argument("--variants", nargs="+", default=single, choices=sorted(VARIANTS), help="single-view stage variants")
-    ap.add_argument("--multi-view-variants", nargs="+", default=multi, choices=sorted(VARIANTS))
+    single = ["reference", "auto", "fp32", "fp32_cl3d", "fp32_nchw", "bf16_all", "bf16_encoder"]
+    multi = ["reference", "auto", "fp32", "fp32_cached", "bf16_all", "bf16_frozen", "bf16_cached"]
+    ap.add_argument("--variants", nargs="+", default=None, choices=sorted(VARIANTS), help=f"single-view stage variants (default {single})")
+    ap.add_argument("--multi-view-variants", nargs="+", default=None, choices=sorted(VARIANTS), help=f"default {multi}")
     ap.add_argument("--stages", nargs="+", default=["single-view", "multi-view"], choices=["single-view", "multi-view"])
     ap.add_argument("--loader-views", type=int, nargs="+", default=[1, 5])
     ap.add_argument("--loader-workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--loader-batches", type=int, default=None, help="batches per loader epoch (default: the whole split)")
     ap.add_argument("--rss-models", nargs="+", default=["F", "A"], choices=["F", "A"])
-    ap.add_argument("--rss-variants", nargs="+", default=["fp32", "bf16_all"], choices=sorted(VARIANTS))
+    ap.add_argument("--rss-variants", nargs="+", default=None, choices=sorted(VARIANTS), help="default: fp32 and bf16_all")
     ap.add_argument("--rss-resolution", type=int, default=128, choices=[32, 64, 128])
     ap.add_argument("--skip", nargs="*", default=[], choices=["train", "loader", "rss"])
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default, one per core)")
@@ -462,7 +492,27 @@ def main() -> None:
 
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     progress = not args.no_progress
+    from p2v.cpu import cpu_kind, use_bf16
+
+    # Where bf16 does not pay (p2v.cpu), its variants are left out unless named.
+    slow_bf16 = not use_bf16(device, training=True)
+    skipped: list[str] = []
+
+    def defaults(given: list[str] | None, default: list[str]) -> list[str]:
+        if given is not None:
+            return given
+        keep = [v for v in default if not (slow_bf16 and VARIANTS[v].bf16 != "none")]
+        skipped.extend(v for v in default if v not in keep and v not in skipped)
+        return keep
+
+    args.variants = defaults(args.variants, single)
+    args.multi_view_variants = defaults(args.multi_view_variants, multi)
+    args.rss_variants = defaults(args.rss_variants, ["fp32", "bf16_all"])
+    if args.out is None:
+        args.out = str(Path(__file__).resolve().parents[1] / "docs" / "results" / f"bench_train_{cpu_kind()}.json")
     results: dict[str, Any] = {
+        "machine": machine(device),
+        "skipped_variants": {"variants": skipped, "why": "bf16 does not pay on this CPU kind (p2v.cpu); name them with --variants"} if skipped else None,
         "device": torch.cuda.get_device_name() if device.type == "cuda" else platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "torch": torch.__version__,
@@ -489,7 +539,7 @@ def main() -> None:
                 x = r[v]
                 ratio = f" (x{x['speedup_vs_reference']:.2f})" if "speedup_vs_reference" in x else ""
                 parts.append(f"{v} {x['samples_per_s']:.1f}/s{ratio}")
-            print(f"train {stage}: " + "  ".join(parts) + f"  load {r['load'][0]}", flush=True)
+            print(f"train {stage}: " + "  ".join(parts) + f"  fastest {r.get('fastest')}  load {r['load'][0]}", flush=True)
             save()
     if args.data and "loader" not in args.skip:
         results["loader"] = bench_loader(args.data, args.loader_views, args.loader_workers, args.batch_size, args.loader_batches, progress)

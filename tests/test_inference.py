@@ -122,7 +122,7 @@ def test_decoder_context_is_channels_last_and_the_same(f32_model):
 
 
 def test_prepared_model_matches_fp32_and_bf16_stays_close(f32_model):
-    x = torch.randn(1, 3, 3, 224, 224)
+    x = torch.randn(1, 2, 3, 224, 224)  # two views: the fusion runs; bf16 is emulated (slow) on AVX2 CPUs
     with torch.inference_mode():
         ref = f32_model(x).volume
         fp32 = prepare_for_inference(copy.deepcopy(f32_model), bf16=False)

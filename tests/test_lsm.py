@@ -156,7 +156,7 @@ def test_gradients_reach_the_image_encoder():
     torch.manual_seed(0)
     # Narrow 3D layers keep the backward pass fast; the path to the encoder is the full one.
     model = build_lsm(fusion="mctx", image_size=64, grid_channels=8, unet3d_channels=(8, 16, 32))
-    out = model(**_inputs(1, 2, 64))
+    out = model(**_inputs(2, 2, 64))  # two objects: oneDNN's 3-D convolutions, not the slow native ones
     out.logits.square().mean().backward()
     grads = [p.grad for p in model.encoder.parameters()]
     assert all(g is not None for g in grads)
@@ -171,8 +171,11 @@ def _permuted(inputs, order):
 @pytest.mark.parametrize("fusion", ["avg", "mctx"])
 def test_avg_and_mctx_do_not_depend_on_view_order(fusion):
     torch.manual_seed(1)
-    model = build_lsm(fusion=fusion, image_size=64).eval()
-    inputs = _inputs(1, 3, 64)
+    # Narrow 3-D layers and two objects: the property depends on neither, the cost does (with
+    # one object of few channels PyTorch picks its slow native 3-D convolution, see
+    # p2v.models.inference.MkldnnConv3d; with two, oneDNN's).
+    model = build_lsm(fusion=fusion, image_size=64, grid_channels=8, unet3d_channels=(8, 16, 32)).eval()
+    inputs = _inputs(2, 3, 64)
     with torch.no_grad():
         a = model(**inputs)
         b = model(**_permuted(inputs, [2, 0, 1]))
@@ -181,8 +184,8 @@ def test_avg_and_mctx_do_not_depend_on_view_order(fusion):
     assert (a.logits - b.logits).abs().max() <= 1e-5
     assert (fa - fb).abs().max() <= 1e-5
     if fusion == "mctx":
-        assert a.weights.shape == (1, 3, 1, 32, 32, 32)
-        assert torch.allclose(a.weights.sum(1), torch.ones(1, 1, 32, 32, 32), atol=1e-5)
+        assert a.weights.shape == (2, 3, 1, 32, 32, 32)
+        assert torch.allclose(a.weights.sum(1), torch.ones(2, 1, 32, 32, 32), atol=1e-5)
         assert torch.allclose(a.weights[:, [2, 0, 1]], b.weights, atol=1e-5)
     else:
         assert a.weights is None
@@ -190,8 +193,8 @@ def test_avg_and_mctx_do_not_depend_on_view_order(fusion):
 
 def test_gru_depends_on_view_order():
     torch.manual_seed(2)
-    model = build_lsm(fusion="gru", image_size=64).eval()
-    inputs = _inputs(1, 3, 64)
+    model = build_lsm(fusion="gru", image_size=64, grid_channels=8, unet3d_channels=(8, 16, 32)).eval()
+    inputs = _inputs(2, 3, 64)  # narrow, two objects (see above)
     with torch.no_grad():
         a = model(**inputs)
         b = model(**_permuted(inputs, [2, 0, 1]))

@@ -280,8 +280,8 @@ def test_bf16_autocast_keeps_probabilities_float32():
     assert torch.sigmoid(logits).max() == 1.0  # the hazard
     assert Sigmoid32()(logits).dtype == torch.float32 and Sigmoid32()(logits).max() < 1.0
     model = build_model("F", 32, refiner=True).eval()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        out = model(_images(1, 2))
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # one view: bf16 is emulated (slow) on AVX2 CPUs
+        out = model(_images(1, 1))
     assert out.volume.dtype == out.fused.dtype == out.coarse.dtype == out.weights.dtype == torch.float32
 
 

@@ -1,4 +1,4 @@
-"""Inference-only fast path: BatchNorm folding, channels-last and pre-cast bf16 weights.
+"""Inference-only fast path: BatchNorm folding, channels-last, pre-cast bf16 weights where bf16 pays.
 
 Nothing here changes what a trained network computes beyond rounding; it changes how:
 
@@ -20,12 +20,20 @@ Nothing here changes what a trained network computes beyond rounding; it changes
   scores without concatenating the four 9-channel feature grids: the score layer is linear
   in them, so each one's share is computed as one extra output channel of the convolution
   that reads it anyway (9 -> 10 channels costs the same as 9 -> 9 in oneDNN), and the shares
-  are summed in float32. The 36-channel concatenation and the 36 -> 1 convolution go.
+  are summed in float32. The 36-channel concatenation and the 36 -> 1 convolution go. On
+  AVX2 its convolutions' outputs are padded to 16 channels (oneDNN computes blocks of 8
+  there, and a partial block costs more than a full one); the decoder hands it a
+  channels-last context (:class:`ChannelsLastContextDecoder`).
+* :class:`MkldnnConv3d` sends every 3-D convolution to oneDNN: PyTorch's own choice runs
+  one-sample, few-channel ones (the calibrated route's 3-D U-Net and per-view block at one
+  object) through a native kernel 7–14× slower.
 * :func:`pool_before_relu` swaps every ReLU that is directly followed by a max pooling (the
   ResNet stem, the encoder's pooled blocks): ``maxpool(relu(x)) == relu(maxpool(x))``
   exactly, and the ReLU then touches a quarter of the values.
 * :func:`prepare_for_inference` does all of it plus channels-last, in place;
-  :func:`inference_model` makes such a copy (the original stays usable) and
+  :func:`inference_model` makes such a copy with this CPU's choices (:mod:`p2v.cpu`: which
+  convolution families go channels-last, the fusion's form, bf16 only where it pays; the
+  original stays usable) and
   :func:`inference_autocast` is the autocast context that goes with it. ``p2v reconstruct``,
   ``p2v eval`` and ``p2v compare`` run through these two.
 
@@ -38,6 +46,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import itertools
 
 import torch
@@ -380,6 +389,68 @@ def cast_weights(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> int:
     return n
 
 
+class MkldnnConv3d(nn.Conv3d):
+    """A :class:`torch.nn.Conv3d` that runs oneDNN's convolution on the CPU whatever the input's size.
+
+    PyTorch's CPU backend choice sends a 3-D convolution with a 3³ kernel and one sample of
+    few channels (``N·C·D·H <= 20480``: 16 channels at 32³, 32 at 16³, 64 at 8³) to its
+    native ``slow_conv3d``, which on the calibrated route's batch-1 3-D U-Net and per-view
+    block is 7–14× slower than oneDNN (1 × 16 × 32³, 16 -> 16, one thread: 47–97 ms against
+    7 ms). Same result up to rounding. Under CPU autocast the input is cast to the weights'
+    dtype (:func:`cast_weights` stores them in bf16), as the autocast convolution would. Other
+    devices, and zero-padding-free modes, go through the module's usual forward.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.device.type != "cpu" or self.padding_mode != "zeros" or isinstance(self.padding, str):
+            return super().forward(x)
+        w, b = self.weight, self.bias
+        if torch.is_autocast_enabled("cpu"):
+            dtype = torch.get_autocast_dtype("cpu")
+            x, w = x.to(dtype), w.to(dtype)
+            b = b.to(dtype) if b is not None else None
+        elif x.dtype != w.dtype:
+            x = x.to(w.dtype)
+        if x.dtype not in (torch.float32, torch.bfloat16) or (x.dtype == torch.bfloat16 and not _mkldnn_bf16()):
+            return self._conv_forward(x, w, b)  # oneDNN has no such kernel here (bf16 needs AVX-512-BW or AVX-NE-CONVERT)
+        return torch.mkldnn_convolution(x, w, b, list(self.padding), list(self.stride), list(self.dilation), self.groups)
+
+
+@functools.lru_cache(maxsize=1)
+def _mkldnn_bf16() -> bool:
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def use_mkldnn_conv3d(model: nn.Module) -> int:
+    """Make every plain Conv3d an :class:`MkldnnConv3d` (in place, same parameters); and every 1³
+    stride-1 transposed 3-D convolution (the decoder's head) the equivalent 1³ convolution. Returns how many."""
+    n = 0
+    for module in list(model.modules()):
+        for name, child in list(module.named_children()):
+            if type(child) is nn.ConvTranspose3d and _pointwise(child):
+                conv = MkldnnConv3d(child.in_channels, child.out_channels, 1, groups=1, bias=child.bias is not None)
+                conv.weight = nn.Parameter(child.weight.detach().transpose(0, 1).contiguous(), requires_grad=False)
+                if child.bias is not None:
+                    conv.bias = nn.Parameter(child.bias.detach().clone(), requires_grad=False)
+                setattr(module, name, conv.to(child.weight.device))
+                n += 1
+        if type(module) is nn.Conv3d:
+            module.__class__ = MkldnnConv3d
+            n += 1
+    return n
+
+
+def _pointwise(conv: nn.ConvTranspose3d) -> bool:
+    return (
+        tuple(conv.kernel_size) == (1, 1, 1)
+        and tuple(conv.stride) == (1, 1, 1)
+        and tuple(conv.padding) == (0, 0, 0)
+        and not any(conv.output_padding)
+        and conv.groups == 1
+        and tuple(conv.dilation) == (1, 1, 1)
+    )
+
+
 def to_channels_last(model: nn.Module, conv2d: bool = True, conv3d: bool = True) -> nn.Module:
     """Channels-last weights for the 2-D (``conv2d``) and 3-D (``conv3d``) convolutions (in place).
 
@@ -492,7 +563,8 @@ def prepare_for_inference(
 ) -> nn.Module:
     """Eval mode, max pooling before ReLU, BatchNorm folded, channels-last, bf16 weights when ``bf16``, big transposed
     convolutions as matrix products (``gemm_deconv``), the concatenation-free multi-scale
-    context-aware fusion (``fast_fusion``, needs ``fold``); in place.
+    context-aware fusion (``fast_fusion``, needs ``fold``), 3-D convolutions always through
+    oneDNN (:class:`MkldnnConv3d`); in place.
 
     ``channels_last``: both convolution families, or ``(conv2d, conv3d)``.
     ``fusion_channel_block``: see :class:`FastMultiScaleContextFusion` (None: this CPU's
@@ -512,6 +584,7 @@ def prepare_for_inference(
                 param = next(model.parameters(), None)
                 fusion_channel_block = choices(param.device if param is not None else None).fusion_channel_block
             use_fast_fusion(model, fusion_channel_block)
+    use_mkldnn_conv3d(model)
     if bf16:
         cast_weights(model, torch.bfloat16)
     cl2d, cl3d = (channels_last, channels_last) if isinstance(channels_last, bool) else channels_last
@@ -526,6 +599,7 @@ __all__ = [
     "ChannelsLastContextDecoder",
     "FastMultiScaleContextFusion",
     "GemmConvTranspose3d",
+    "MkldnnConv3d",
     "bf16_supported",
     "cast_weights",
     "compile_for_inference",
@@ -539,4 +613,5 @@ __all__ = [
     "use_channels_last_context",
     "use_fast_fusion",
     "use_gemm_conv_transpose",
+    "use_mkldnn_conv3d",
 ]
