@@ -69,10 +69,12 @@ def make_photos(folder: Path, n: int, size: tuple[int, int], quality: int = 90, 
     (folder / "masks").mkdir(parents=True, exist_ok=True)
     (folder / "hand").mkdir(exist_ok=True)
     t0 = time.perf_counter()
+    made = 0
     for i, r in enumerate(renders[:n]):
         photo = folder / f"photo_{i}.jpg"
         if photo.exists() and (folder / "masks" / f"photo_{i}.png").exists() and (folder / "hand" / f"photo_{i}.png").exists():
             continue
+        made += 1
         obj = Image.open(r).convert("RGBA").resize((side, side), Image.Resampling.BICUBIC)
         canvas = Image.new("RGBA", (w, h), (235, 232, 228, 255))
         at = ((w - side) // 2, (h - side) // 2)
@@ -99,7 +101,7 @@ def make_photos(folder: Path, n: int, size: tuple[int, int], quality: int = 90, 
         "jpeg_quality": quality,
         "mean_file_mb": round(float(np.mean([p.stat().st_size for p in photos])) / 2**20, 2),
         "object_side_fraction_of_height": object_side,
-        "generation_seconds": round(time.perf_counter() - t0, 1),
+        "generation_seconds": round(time.perf_counter() - t0, 1) if made else None,  # None: made by an earlier run (--photos)
     }
 
 
