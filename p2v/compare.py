@@ -20,9 +20,18 @@ Pose sources:
 * ``shape``: poses from the shape prior: the uncalibrated prediction from the same n views
   posed against their alpha masks (``p2v.pose_prior``, R2N2's camera distribution as the
   prior), in the object frame, no alignment to the reference.
-* ``auto``: what ``--poses auto`` does: COLMAP where it registers ≥ 3 of the n views and passes
-  its check, merged into the shape frame; else the shape prior; else none. ``pose_branches``
-  counts the branches.
+* ``coherence``: silhouette coherence (:func:`p2v.pose_prior.coherence_poses`: the n views'
+  masks against each other, SIFT pairs of the input images; R2N2's camera band as the prior),
+  no category prior, in a reference-free frame; its volume is resampled into the data set's
+  frame through the similarity fixed by the **first view's ground-truth camera only**
+  (rotation ``R0_gtᵀ R0_est``, scale from camera 0's distance to the object's centre; no search
+  against the ground-truth shape or the other cameras). Its rotation errors are relative to
+  the first view.
+* ``auto``: what ``--poses auto`` does: COLMAP where it registers ≥ 3 of the n views, passes
+  its check and explains their silhouettes (:func:`p2v.pose_prior.colmap_explains_silhouettes`),
+  merged into the shape frame; else the shape prior or coherence, whichever the image check of
+  :func:`p2v.pose_prior.choose_by_check` prefers; else none. ``pose_branches`` counts the
+  branches.
 
 Methods:
 
@@ -180,6 +189,7 @@ class Setting:
     crop: tuple[float, float, float, float]  # the test crop of a 137² render (pre_crop)
     colmap_options: Any = None
     shape_options: Any = None
+    coherence_options: Any = None
 
 
 class ObjectViews:
@@ -356,6 +366,86 @@ class ShapePriorPoses:
         return Poses(cams, list(keep), reason, seconds, branch=choice.branch, rotation_errors_deg=errors)
 
 
+def input_rgb(sample: dict[str, Any], n: int) -> list[np.ndarray]:
+    """The first ``n`` network input images of a collated sample as ``(S, S, 3)`` uint8 RGB (undoing the mean/std 0.5 normalisation)."""
+    x = (sample["images"][0, :n].float() * 0.5 + 0.5).clamp(0, 1) * 255
+    return [np.ascontiguousarray(v.permute(1, 2, 0).round().to(torch.uint8).numpy()) for v in x]
+
+
+def first_view_gauge(est: Cameras, gt: Cameras) -> tuple[float, np.ndarray]:
+    """``(s, M)`` with ``X_gt = s · M · X_est``, fixed by the first view's ground-truth camera alone."""
+    M = gt.R[0].double().T @ est.R[0].double()
+    s = float(gt.centers[0].double().norm() / est.centers[0].double().norm().clamp_min(1e-9))
+    return s, M.numpy()
+
+
+class CoherencePoses:
+    """Silhouette coherence with SIFT pairs, no category prior; a reference-free frame (module docstring)."""
+
+    key, estimates = "coherence", True
+
+    def pairs(self, obj: ObjectViews, n: int) -> list:
+        from calib.coherence_poses import match_views
+
+        return obj._once(("coherence-pairs", n), lambda: match_views(input_rgb(obj.sample, n), obj.masks[:n, 0], obj.gt_cameras.K[:n]))
+
+    def poses(self, obj: ObjectViews, n: int) -> Poses:
+        from calib.coherence_poses import CoherencePoseError, estimate_coherence_poses, r2n2_coherence_options, relative_rotation_deg
+
+        if n < 2:
+            return Poses(None, reason="silhouette coherence needs at least two views", branch="none")
+        t0 = time.perf_counter()
+        try:
+            pairs = self.pairs(obj, n)
+            res = estimate_coherence_poses(obj.masks[:n, 0], obj.gt_cameras.K[:n], obj.setting.coherence_options or r2n2_coherence_options(), pairs=pairs)
+        except CoherencePoseError as e:
+            return Poses(None, reason=f"silhouette coherence failed ({e})", seconds=time.perf_counter() - t0, branch="none")
+        gt = obj.gt_cameras[:n]
+        s, M = first_view_gauge(res.cameras, gt)
+        to_est = np.eye(4)
+        to_est[:3, :3] = M.T / s
+        errors = relative_rotation_deg(res.cameras.R, gt.R)[1:].tolist()
+        return Poses(res.cameras, list(range(n)), "silhouette coherence, first-view gauge", time.perf_counter() - t0, branch="coherence",
+                     rotation_errors_deg=errors, grid=GridPlacement(obj.grid.resolution), to_grid=to_est)
+
+
+class AutoPoses:
+    """What ``--poses auto`` chooses: COLMAP (merged with the shape prior), the shape prior or coherence, by the image check."""
+
+    key, estimates = "auto", True
+
+    def poses(self, obj: ObjectViews, n: int) -> Poses:
+        from p2v.pose_prior import choose_by_check, colmap_explains_silhouettes
+
+        if n < 2:
+            return Poses(None, reason="poses need at least two views", branch="none")
+        found, reasons, seconds = [], [], 0.0
+        if n >= 3 and all(p.exists() for p in obj.hr_paths(n)):
+            res, sec = obj.colmap(n)
+            check = (res.report.get("check") or {}) if res is not None else {}
+            if res is not None and len(res.registered) >= 3 and check.get("passed", True):
+                t0 = time.perf_counter()
+                cams, keep = obj.colmap_input_cameras(res)
+                ok, _ = colmap_explains_silhouettes(obj.masks[:n, 0], cams, keep, COHERENCE.pairs(obj, n), obj.setting.coherence_options)
+                if ok:  # COLMAP merged into the shape frame (or alone), as --poses auto
+                    chosen = SHAPE_AUTO.poses(obj, n)
+                    return replace(chosen, reason="COLMAP explains the silhouettes; " + chosen.reason, seconds=chosen.seconds + time.perf_counter() - t0)
+                seconds += sec + time.perf_counter() - t0
+                reasons.append("COLMAP's cameras do not explain the silhouettes")
+            else:
+                seconds += sec
+                reasons.append("COLMAP not usable")
+        found = [obj.poses(source, n) for source in (SHAPE, COHERENCE)]
+        cands = [p for p in found if p.cameras is not None]
+        seconds += sum(p.seconds for p in found)
+        if not cands:
+            return Poses(None, reason="; ".join(reasons + [p.reason for p in found]), seconds=seconds, branch="none")
+        t0 = time.perf_counter()
+        pick, why, _ = choose_by_check([(p.branch, p.cameras, p.keep) for p in cands], obj.masks[:n, 0], COHERENCE.pairs(obj, n), obj.setting.coherence_options)
+        chosen = cands[pick]
+        return replace(chosen, reason="; ".join(reasons + why), seconds=seconds + time.perf_counter() - t0)
+
+
 # --------------------------------------------------------------------------- methods
 
 
@@ -422,7 +512,8 @@ class VisualHull:
 
 # --------------------------------------------------------------------------- the rows
 
-NO_POSES, GT, COLMAP, COLMAP_FREE, SHAPE, AUTO = NoPoses(), DatasetPoses(), ColmapPoses("aligned"), ColmapPoses("free"), ShapePriorPoses("shape"), ShapePriorPoses("auto")
+NO_POSES, GT, COLMAP, COLMAP_FREE, SHAPE, SHAPE_AUTO = NoPoses(), DatasetPoses(), ColmapPoses("aligned"), ColmapPoses("free"), ShapePriorPoses("shape"), ShapePriorPoses("auto")
+COHERENCE, AUTO = CoherencePoses(), AutoPoses()
 UNCALIBRATED, CALIBRATED, VISUAL_HULL = Uncalibrated(), Calibrated(), VisualHull()
 
 ENTRIES: dict[str, Row] = {
@@ -432,6 +523,7 @@ ENTRIES: dict[str, Row] = {
     "calibrated-colmap": Row(COLMAP, CALIBRATED),
     "calibrated-colmap-free": Row(COLMAP_FREE, CALIBRATED),
     "calibrated-shape": Row(SHAPE, CALIBRATED),
+    "calibrated-coherence": Row(COHERENCE, CALIBRATED),
     "calibrated-auto": Row(AUTO, CALIBRATED),
     "visual-hull-gt": Row(GT, VISUAL_HULL),
     "visual-hull-shape": Row(SHAPE, VISUAL_HULL),

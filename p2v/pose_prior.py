@@ -1,9 +1,13 @@
-"""Poses from the shape prior: the uncalibrated route's reconstruction posed against each view's mask.
+"""Poses without given cameras: the shape prior, silhouette coherence, and COLMAP merged with them.
 
-:mod:`calib.shape_poses` does the geometry (it knows nothing of networks); this module feeds
-it: the masks of the network's input views (alpha cropped and resized exactly as the images
-were) and the intrinsics of those views, and it merges COLMAP's poses with the shape prior's
-where COLMAP registered only some views.
+:mod:`calib.shape_poses` (the uncalibrated route's reconstruction posed against each view's
+mask) and :mod:`calib.coherence_poses` (the views posed against each other's silhouettes, no
+category prior) do the geometry and know nothing of networks; this module feeds them: the
+masks of the network's input views (alpha cropped and resized exactly as the images were), the
+same crops of the images for feature matches, and the intrinsics of those views. It merges
+COLMAP's poses with the shape prior's where COLMAP registered only some views, and makes the
+``--poses auto`` choice between COLMAP, the shape prior and coherence by a check measured on
+the images (:func:`choose_by_check`).
 
 The focal length of user photos is unknown: the network input views are given the focal of
 the R2N2 test inputs (Blender's 35 mm lens, a 128-pixel centre crop of a 137-pixel render
@@ -27,6 +31,13 @@ from calib.shape_poses import ShapePoseOptions, ShapePoseResult, estimate_shape_
 from p2v.grid import GridPlacement
 
 R2N2_TEST_CROP = 128 / 137  # the official centre crop of a 137² render
+POSE_METHODS = ("shape", "coherence", "auto")  # what --poses / poses= answer through choose_poses
+# --poses auto: COLMAP's cameras are used where they explain the silhouettes of the views it
+# registered at least this well (pose_check's coherence; exact cameras score 0.98-1.0) ...
+COLMAP_MIN_COHERENCE = 0.95
+# ... else the shape prior unless coherence's check (silhouette coherence + feature agreement)
+# beats the shape prior's by more than this.
+AUTO_MARGIN = 0.01
 
 
 def input_intrinsics(size: int = 224) -> torch.Tensor:
@@ -36,6 +47,20 @@ def input_intrinsics(size: int = 224) -> torch.Tensor:
     K[1, 2] -= (137 - 128) // 2
     K[:2] *= size / 128
     return torch.tensor(K, dtype=torch.float32)
+
+
+def crop_images(images: Sequence[np.ndarray], boxes: Sequence[tuple[int, int, int, int]], size: int = 224) -> list[np.ndarray]:
+    """RGB(A) images ``(H_i, W_i, C)`` uint8 cropped by ``(left, top, width, height)`` (zeros outside) and resized → ``size²`` RGB uint8."""
+    out = []
+    for img, (left, top, w, h) in zip(images, boxes):
+        a = np.asarray(img)[..., :3]
+        crop = np.zeros((h, w, 3), np.uint8)
+        y0, x0 = max(0, top), max(0, left)
+        y1, x1 = min(a.shape[0], top + h), min(a.shape[1], left + w)
+        if y1 > y0 and x1 > x0:
+            crop[y0 - top : y1 - top, x0 - left : x1 - left] = a[y0:y1, x0:x1]
+        out.append(cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA if w > size else cv2.INTER_LINEAR))
+    return out
 
 
 def crop_masks(alphas: Sequence[np.ndarray], boxes: Sequence[tuple[int, int, int, int]], size: int = 224) -> torch.Tensor:
@@ -200,15 +225,20 @@ def _colmap_usable(result, min_views: int = 3) -> tuple[bool, str]:
 
 @dataclass
 class PoseChoice:
-    """The poses ``--poses shape|auto`` settled on.
+    """The poses ``--poses shape|coherence|auto`` settled on.
 
     Attributes:
-        branch: ``"colmap+shape"``, ``"colmap"``, ``"shape"`` or ``"none"``.
+        branch: ``"colmap+shape"``, ``"colmap"``, ``"shape"``, ``"coherence"`` or ``"none"``.
         keep: indices of the views with a camera.
         cameras: their cameras ``(len(keep),)`` in the network input views' pixels, grid frame.
         reasons: why this branch, in the order the sources were tried.
         sim: COLMAP world → grid frame (None without COLMAP); points: COLMAP's sparse points.
-        report: ``pose_estimation`` (COLMAP), ``shape_poses``, ``pose_merge`` entries.
+        report: ``pose_estimation`` (COLMAP), ``shape_poses``, ``coherence_poses``, ``pose_merge``,
+            ``pose_check`` entries.
+        frame: ``"object"``: the uncalibrated reconstruction's canonical frame (shape prior,
+            COLMAP merged into it), where that reconstruction may serve as the calibrated
+            model's ``prior``; ``"free"``: a reference-free frame of the cameras' own (COLMAP
+            alone, coherence: +Y up, the object centred, no canonical yaw), where it may not.
     """
 
     branch: str
@@ -218,6 +248,78 @@ class PoseChoice:
     sim: Any = None
     points: np.ndarray | None = None
     report: dict = dataclass_field(default_factory=dict)
+    frame: str = "object"
+
+
+def coherence_options(options: Any = None):
+    """:class:`calib.coherence_poses.CoherencePoseOptions` for user photos (``options`` as given where set)."""
+    from calib.coherence_poses import CoherencePoseOptions
+
+    return options if options is not None else CoherencePoseOptions()
+
+
+def coherence_poses(masks: torch.Tensor, images: Sequence[np.ndarray] | None = None, K: torch.Tensor | None = None, options: Any = None, names: Sequence[str] | None = None, features: bool = True):
+    """Cameras of the network input views ``masks (V, S, S)`` from silhouette coherence (and SIFT pairs of ``images``).
+
+    ``K`` defaults to :func:`input_intrinsics` of the masks' size. Returns ``(result, pairs)``:
+    a :class:`calib.coherence_poses.CoherencePoseResult` (reference-free frame) and the feature
+    pairs used.
+    """
+    from calib.coherence_poses import estimate_coherence_poses, match_views
+
+    if K is None:
+        K = input_intrinsics(masks.shape[-1])
+    pairs = match_views(images, masks, K) if features and images is not None else []
+    return estimate_coherence_poses(masks, K, coherence_options(options), names, pairs), pairs
+
+
+def colmap_explains_silhouettes(masks: torch.Tensor, cams: Cameras, index: Sequence[int], pairs: Sequence[Any] = (), options: Any = None) -> tuple[bool, dict]:
+    """Whether COLMAP's cameras ``cams`` of the views ``index`` (network input pixels) pass ``--poses auto``'s image check.
+
+    COLMAP's own check is epipolar (its matches); this one asks the silhouettes: the coherence of
+    the registered views' masks under its cameras must reach :data:`COLMAP_MIN_COHERENCE`. A
+    few-view model that registered with wrong poses fails it.
+    """
+    from calib.coherence_poses import pose_check
+
+    keep = list(index)
+    remap = {k: i for i, k in enumerate(keep)}
+    sub = [type(p)(remap[p.i], remap[p.j], p.rotation, p.inliers, p.weight) for p in pairs if p.i in remap and p.j in remap]
+    check = pose_check(masks[torch.tensor(keep)], cams, sub, coherence_options(options))
+    return check["coherence"] >= COLMAP_MIN_COHERENCE, check
+
+
+def choose_by_check(candidates: Sequence[tuple[str, Cameras, Sequence[int]]], masks: torch.Tensor, pairs: Sequence[Any] = (), options: Any = None, margin: float = AUTO_MARGIN) -> tuple[int, list[str], dict]:
+    """The ``--poses auto`` decision: the candidates' cameras scored against the images.
+
+    Every candidate ``(name, cameras of its views, indices of those views)`` gets
+    :func:`calib.coherence_poses.pose_check` on its views' masks (silhouette coherence plus the
+    agreement with the feature pairs among those views). The candidates are listed in order of
+    preference (COLMAP, the shape prior, coherence: the first two are the more accurate where
+    they work); the first whose score is within ``margin`` of the best is chosen.
+
+    Returns:
+        ``(index of the chosen candidate, reasons, report {name: check})``.
+    """
+    from calib.coherence_poses import pose_check
+
+    report, scores = {}, []
+    for name, cams, keep in candidates:
+        keep = list(keep)
+        sub = [p for p in pairs if p.i in keep and p.j in keep]
+        remap = {k: i for i, k in enumerate(keep)}
+        sub = [type(p)(remap[p.i], remap[p.j], p.rotation, p.inliers, p.weight) for p in sub]
+        try:
+            check = pose_check(masks[torch.tensor(keep)], cams, sub, coherence_options(options))
+        except ValueError as e:  # e.g. fewer than two views
+            check = {"score": float("-inf"), "error": str(e)}
+        report[name] = check
+        scores.append(check["score"])
+    best = max(scores)
+    pick = next(i for i, sc in enumerate(scores) if sc >= best - margin)
+    listed = ", ".join(f"{n} {sc:.3f}" for (n, _, _), sc in zip(candidates, scores))
+    reasons = [f"chose {candidates[pick][0]} by the image check (silhouette coherence + feature agreement: {listed}; preferred order within {margin:g} of the best)"]
+    return pick, reasons, report
 
 
 def choose_poses(
@@ -229,29 +331,36 @@ def choose_poses(
     out,
     options: ShapePoseOptions | None = None,
     colmap_options: Any = None,
+    coherence_opts: Any = None,
 ) -> PoseChoice:
-    """COLMAP (``auto`` only), then the shape prior: the first that poses enough views.
+    """The poses of ``--poses shape|coherence|auto``.
 
-    ``auto``: COLMAP if it registers ≥ 3 views and passes its check, brought into the shape
-    frame by a Sim(3) with the views it dropped posed by the shape prior
-    (:func:`merge_colmap_and_shape`); without a usable shape prior COLMAP's views alone in the
-    reference-free frame (:func:`calib.align.normalize_frame`). Else (and for ``shape``) the
-    shape prior's views, if it posed at least 2. Else branch ``"none"``.
+    ``shape``: the shape prior's views, if it posed at least 2. ``coherence``: silhouette
+    coherence with SIFT pairs (:func:`coherence_poses`; reference-free frame). ``auto``: COLMAP
+    if it registers ≥ 3 views, passes its epipolar check and its cameras explain the registered
+    views' silhouettes (:func:`colmap_explains_silhouettes`), brought into the shape frame by a
+    Sim(3) with the views it dropped posed by the shape prior (:func:`merge_colmap_and_shape`),
+    else alone in the reference-free frame of :func:`calib.align.normalize_frame`; else the
+    shape prior or coherence, whichever the check measured on the images prefers
+    (:func:`choose_by_check`); the checks in ``report["pose_check"]``. No candidate: branch
+    ``"none"``.
 
     Args:
         info: ``prepare_views``'s info for ``rgba``; shape_volume: the uncalibrated
-            :class:`p2v.reconstruct.Reconstruction` of the same views.
+            :class:`p2v.reconstruct.Reconstruction` of the same views (unused by ``coherence``).
+        options, colmap_options, coherence_opts: the sources' options.
     """
     import time
     from pathlib import Path
 
     from calib.align import Sim3, normalize_frame
+    from calib.coherence_poses import CoherencePoseError
     from calib.colmap import ColmapOptions, PoseEstimationError, estimate_poses
     from calib.shape_poses import ShapePoseError
     from p2v.errors import P2VError
 
-    if method not in ("shape", "auto"):
-        raise P2VError(f"pose method must be 'shape' or 'auto', got {method!r}")
+    if method not in POSE_METHODS:
+        raise P2VError(f"pose method must be one of {', '.join(POSE_METHODS)}, got {method!r}")
     names = [Path(p).name for p in image_paths]
     report: dict = {}
     reasons: list[str] = []
@@ -268,22 +377,49 @@ def choose_poses(
         if not usable:
             colmap = None
 
-    shape = None
-    t0 = time.perf_counter()
+    masks = None
     try:
         masks = view_masks(rgba, info)
-        shape = shape_poses(shape_volume.probabilities, shape_volume.placement, masks, options=options, names=names)
-        report["shape_poses"] = {**shape.report, "seconds": time.perf_counter() - t0}
-        if int(shape.ok.sum()) < 2:
-            reasons.append(f"the shape prior posed {int(shape.ok.sum())} of {len(names)} views (needs 2)")
-            shape = None
     except ShapePoseError as e:
-        reasons.append(f"the shape prior failed ({e})")
+        reasons.append(f"no silhouettes ({e})")
         report["shape_poses"] = {"error": str(e)}
 
+    shape = None
+    if method in ("shape", "auto") and masks is not None:
+        t0 = time.perf_counter()
+        try:
+            shape = shape_poses(shape_volume.probabilities, shape_volume.placement, masks, options=options, names=names)
+            report["shape_poses"] = {**shape.report, "seconds": time.perf_counter() - t0}
+            if int(shape.ok.sum()) < 2:
+                reasons.append(f"the shape prior posed {int(shape.ok.sum())} of {len(names)} views (needs 2)")
+                shape = None
+        except ShapePoseError as e:
+            reasons.append(f"the shape prior failed ({e})")
+            report["shape_poses"] = {"error": str(e)}
+
+    coherence, pairs = None, []
+    if method in ("coherence", "auto") and masks is not None:
+        t0 = time.perf_counter()
+        try:
+            images = crop_images(rgba, [tuple(int(x) for x in v["crop"]) for v in info["views"]], masks.shape[-1])
+            coherence, pairs = coherence_poses(masks, images, options=coherence_opts, names=names)
+            report["coherence_poses"] = {**coherence.report, "seconds": time.perf_counter() - t0}
+        except CoherencePoseError as e:
+            reasons.append(f"silhouette coherence failed ({e})")
+            report["coherence_poses"] = {"error": str(e)}
+
+    if colmap is not None and masks is not None:
+        index = [names.index(n) for n in colmap.registered]
+        ok, check = colmap_explains_silhouettes(masks, to_input_cameras(colmap.cameras, {"views": [info["views"][i] for i in index]}), index, pairs, coherence_opts)
+        report["pose_check"] = {"colmap": check}
+        if not ok:
+            reasons.append(f"COLMAP's cameras do not explain the silhouettes (coherence {check['coherence']:.3f} < {COLMAP_MIN_COHERENCE:g})")
+            colmap = None
+    candidates: list[PoseChoice] = []
     if colmap is not None:
         index = [names.index(n) for n in colmap.registered]
         sub = {"views": [info["views"][i] for i in index]}
+        merged_choice = None
         if shape is not None:
             try:
                 merged, merge_report = merge_colmap_and_shape(to_input_cameras(colmap.cameras, sub), index, shape)
@@ -291,16 +427,29 @@ def choose_poses(
                 report["pose_merge"] = merge_report
                 d = merge_report["sim3_colmap_to_shape"]
                 sim = Sim3(d["s"], np.asarray(d["R"]), np.asarray(d["t"]))
-                reasons.append(f"merged with the shape prior's poses ({len(keep) - len(index)} view(s) COLMAP dropped)")
-                return PoseChoice("colmap+shape", keep, merged[torch.tensor(keep)], reasons, sim, colmap.points, report)
+                why = f"merged with the shape prior's poses ({len(keep) - len(index)} view(s) COLMAP dropped)"
+                merged_choice = PoseChoice("colmap+shape", keep, merged[torch.tensor(keep)], [why], sim, colmap.points, {}, "object")
             except ValueError as e:
                 reasons.append(f"COLMAP not merged with the shape prior ({e})")
-        cams, sim = normalize_frame(colmap.cameras, colmap.points)
-        return PoseChoice("colmap", index, to_input_cameras(cams, sub), reasons, sim, colmap.points, report)
+        if merged_choice is None:
+            cams, sim = normalize_frame(colmap.cameras, colmap.points)
+            merged_choice = PoseChoice("colmap", index, to_input_cameras(cams, sub), [], sim, colmap.points, {}, "free")
+        candidates.append(merged_choice)
     if shape is not None:
         keep = [i for i in range(len(names)) if bool(shape.ok[i])]
-        return PoseChoice("shape", keep, shape.cameras[torch.tensor(keep)], reasons, None, None, report)
-    return PoseChoice("none", [], None, reasons, None, None, report)
+        candidates.append(PoseChoice("shape", keep, shape.cameras[torch.tensor(keep)], [], None, None, {}, "object"))
+    if coherence is not None:
+        candidates.append(PoseChoice("coherence", list(range(len(names))), coherence.cameras, [], None, None, {}, "free"))
+    if not candidates:
+        return PoseChoice("none", [], None, reasons, None, None, report)
+    pick = 0
+    if method == "auto" and len(candidates) > 1 and candidates[0].branch not in ("colmap", "colmap+shape"):
+        pick, why, checks = choose_by_check([(c.branch, c.cameras, c.keep) for c in candidates], masks, pairs, coherence_opts)
+        report["pose_check"] = {**report.get("pose_check", {}), **checks}
+        reasons.extend(why)
+    chosen = candidates[pick]
+    chosen.report, chosen.reasons = report, reasons + chosen.reasons
+    return chosen
 
 
 def reconstruct_with_pose_prior(
@@ -364,9 +513,17 @@ def reconstruct_with_pose_prior(
 
 
 def poses_for_images(
-    method: str, image_paths: Sequence, out, model: str | None = None, mask_mode: str = "auto", options: ShapePoseOptions | None = None, colmap_options: Any = None, masks: Any = None
+    method: str,
+    image_paths: Sequence,
+    out,
+    model: str | None = None,
+    mask_mode: str = "auto",
+    options: ShapePoseOptions | None = None,
+    colmap_options: Any = None,
+    masks: Any = None,
+    coherence_opts: Any = None,
 ):
-    """``p2v poses --method shape|auto``: cameras of the images ``(len(names),)`` in their own pixels, the grid frame.
+    """``p2v poses --method shape|coherence|auto``: cameras of the images ``(len(names),)`` in their own pixels, the grid frame.
 
     The views are decoded at the working size (:func:`p2v.data.folder.load_views`); ``masks``:
     a folder of the user's mask files (mask mode ``file``).
@@ -388,15 +545,25 @@ def poses_for_images(
         mask_mode = "file"
     names = [Path(p).name for p in image_paths]
     views, _, info = prepare_views(rgba, None, mask_mode=mask_mode, names=names)
-    net, _ = load_checkpoint(resolve_model(model, "uncalibrated"))
-    uncal = reconstruct_uncalibrated(net, views)
-    choice = choose_poses(method, image_paths, rgba, info, uncal, out, options, colmap_options)
+    uncal = None
+    if method != "coherence":  # coherence needs no network
+        net, _ = load_checkpoint(resolve_model(model, "uncalibrated"))
+        uncal = reconstruct_uncalibrated(net, views)
+    choice = choose_poses(method, image_paths, rgba, info, uncal, out, options, colmap_options, coherence_opts)
     if choice.branch == "none":
         raise ShapePoseError("; ".join(choice.reasons))
     keep = choice.keep
     cams = to_image_cameras(choice.cameras, {"views": [info["views"][i] for i in keep]}, [(rgba[i].shape[1], rgba[i].shape[0]) for i in keep])
     cams = match_image_sizes(cams, [loaded[i].original_size for i in keep], [names[i] for i in keep], warn=False)
-    report = {**choice.report, "method": method, "poses": choice.branch, "pose_reason": "; ".join(choice.reasons), "registered": [names[i] for i in keep], "dropped": [n for i, n in enumerate(names) if i not in keep]}
+    report = {
+        **choice.report,
+        "method": method,
+        "poses": choice.branch,
+        "frame": choice.frame,
+        "pose_reason": "; ".join(choice.reasons),
+        "registered": [names[i] for i in keep],
+        "dropped": [n for i, n in enumerate(names) if i not in keep],
+    }
     return cams, [names[i] for i in keep], report
 
 

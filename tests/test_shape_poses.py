@@ -152,7 +152,16 @@ def car(monkeypatch):
         return real(torch.from_numpy(occ), placement, masks, K, options, names)
 
     monkeypatch.setattr(pp, "shape_poses", exact_shape)
+    # These tests hold the COLMAP and shape-prior branches of --poses auto; silhouette coherence,
+    # its third candidate, is left out here (tests/test_coherence_poses.py has auto with it).
+    monkeypatch.setattr(pp, "coherence_poses", _no_coherence)
     return paths, r2n2_cameras(meta, 137)
+
+
+def _no_coherence(*a, **k):
+    from calib.coherence_poses import CoherencePoseError
+
+    raise CoherencePoseError("left out of this test")
 
 
 def _fake_colmap(monkeypatch, cams: Cameras | None, registered: int = N_VIEWS):

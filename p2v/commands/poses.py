@@ -1,4 +1,4 @@
-"""``p2v poses IMAGE_OR_DIR... --out DIR``: camera poses of an object's views by COLMAP, the shape prior, or both."""
+"""``p2v poses IMAGE_OR_DIR... --out DIR``: camera poses of an object's views by COLMAP, the shape prior, silhouette coherence, or the best of them."""
 
 from __future__ import annotations
 
@@ -16,10 +16,12 @@ def register(subparsers) -> None:
     )
     p.add_argument("images", nargs="+", metavar="IMAGE_OR_DIR", help="image files or folders of images (RGBA: the alpha channel masks the features)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--method", default="colmap", choices=["colmap", "shape", "auto"],
+    p.add_argument("--method", default="colmap", choices=["colmap", "shape", "coherence", "auto"],
                    help="colmap: structure from motion; shape: align each view's silhouette to the uncalibrated reconstruction (object frame, "
-                   "needs masks); auto: COLMAP if it registers >= 3 views and passes its check (merged with the shape prior for the views "
-                   "it dropped), else shape (default: %(default)s)")
+                   "needs masks); coherence: pose the views against each other's silhouettes (+ SIFT pairs), no category prior, "
+                   "object-centred captures, a frame of their own (+Y up, the object centred, view 0 at azimuth 0); auto: COLMAP "
+                   "(if it registers >= 3 views and passes its check, merged with the shape prior for the views it dropped), "
+                   "shape or coherence, whichever explains the images best (the check in report.json) (default: %(default)s)")
     p.add_argument("--model", help="uncalibrated checkpoint for --method shape/auto (default: bundled Pix2Vox++/F)")
     p.add_argument("--mask", choices=["auto", "alpha", "uniform", "grabcut"], default="auto", help="masks for --method shape/auto (default: %(default)s)")
     p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL"], help="model of the shared camera when intrinsics are unknown (default: %(default)s)")
@@ -50,7 +52,7 @@ def _match_reference(est, names: list[str], ref, ref_names: list[str], path: str
 
 
 def _run_shape(args: argparse.Namespace, images: list) -> int:
-    """``--method shape|auto``: cameras in the object's frame (p2v.pose_prior), written as cameras.json + report.json."""
+    """``--method shape|coherence|auto``: cameras from p2v.pose_prior (the object frame, or a reference-free one), written as cameras.json + report.json."""
     from pathlib import Path
 
     import torch
@@ -72,17 +74,30 @@ def _run_shape(args: argparse.Namespace, images: list) -> int:
         ref, ref_names = read_cameras_json(args.reference, dtype=torch.float64)
         ref_sel = _match_reference(cams, names, ref, ref_names, args.reference)
         from calib.align import _rotation_angle_deg
+        from calib.coherence_poses import relative_rotation_deg
 
-        # Both in the object frame: errors without alignment; also after a Sim(3) where 3 views allow it.
+        # Object frame (shape prior): errors without alignment. Every frame: rotations relative to
+        # the first view (the gauge of a reference-free frame); after a Sim(3) where 3 views allow it.
         rot = _rotation_angle_deg(cams.R.double().numpy(), ref_sel.R.numpy())
-        report["evaluation"] = {"rotation_deg": rot.tolist(), "median_rotation_deg": float(torch.tensor(rot).median())}
+        rel = relative_rotation_deg(cams.R, ref_sel.R)[1:]
+        report["evaluation"] = {
+            "frame": report.get("frame", "object"),
+            "rotation_deg": rot.tolist(),
+            "median_rotation_deg": float(torch.tensor(rot).median()),
+            "rotation_relative_to_first_deg": rel.tolist(),
+            "median_rotation_relative_to_first_deg": float(rel.median()) if len(rel) else None,
+        }
         if len(names) >= 3:
             report["evaluation"]["after_sim3"] = {k: v for k, v in align_cameras(cams.to(torch.float64), ref_sel)[2].items() if k.startswith("median")}
-        print(f"rotation error against the reference (object frame): median {report['evaluation']['median_rotation_deg']:.2f}°")
+        if report["evaluation"]["frame"] == "object":
+            print(f"rotation error against the reference (object frame): median {report['evaluation']['median_rotation_deg']:.2f}°")
+        if len(rel):
+            print(f"rotation error relative to the first view: median {float(rel.median()):.2f}°")
     write_json(out / "report.json", report)
-    amb = (report.get("shape_poses") or {}).get("views_ambiguous", 0)
-    print(f"{report['poses']} poses for {len(names)} of {len(images)} views ({report['pose_reason'] or 'shape prior'})"
-          f"{f'; {amb} view(s) ambiguous (see report.json)' if amb else ''}")
+    amb = (report.get("shape_poses") or {}).get("views_ambiguous", 0) if report["poses"] != "coherence" else 0
+    coh_amb = report["poses"] == "coherence" and (report.get("coherence_poses") or {}).get("ambiguous", False)
+    print(f"{report['poses']} poses for {len(names)} of {len(images)} views ({report['pose_reason'] or report['poses']})"
+          f"{f'; {amb} view(s) ambiguous (see report.json)' if amb else ''}{'; other camera sets explain the silhouettes as well (see report.json)' if coh_amb else ''}")
     print(f"wrote {out}/cameras.json, report.json")
     return 0
 

@@ -11,8 +11,11 @@ to the uncalibrated route; ``report.json`` records which route produced the resu
 ``report.html`` shows it all in one offline page: inputs, the result to turn around, the route
 and why, and the cameras and sparse points when there are poses.
 ``--poses shape`` poses the views against the uncalibrated reconstruction's silhouettes (no
-COLMAP; masks needed); ``--poses auto`` tries COLMAP, then the shape prior, then keeps the
-uncalibrated result (``poses`` and ``pose_reason`` in the report).
+COLMAP; masks needed); ``--poses coherence`` poses them against each other's silhouettes (and
+SIFT matches where the texture allows; no category prior; cameras around the object, looking
+at it); ``--poses auto`` runs COLMAP, the shape prior and coherence and keeps the cameras that
+explain the images best (silhouette coherence and feature agreement, ``pose_check`` in the
+report), else the uncalibrated result (``poses`` and ``pose_reason`` in the report).
 ``--masks DIR`` takes the objects' masks from files (``DIR/<image name>``, else any image
 of the same stem, else ``<image name>.png``; any non-zero pixel is object); COLMAP then
 extracts features inside them only. Photos are decoded at 1024 pixels on the longer side
@@ -33,7 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", help="uncalibrated checkpoint (default: bundled Pix2Vox++/F 32³)")
     p.add_argument("--lsm-model", help="calibrated checkpoint (default: bundled LSM-Ctx-Fusion 32³)")
     p.add_argument("--poses", help="cameras.json | transforms.json | 'colmap' | COLMAP model folder | 'shape' (poses from the uncalibrated "
-                   "reconstruction's silhouettes) | 'auto' (COLMAP if it registers >= 3 views and passes its check, else 'shape', else uncalibrated): use the calibrated route")
+                   "reconstruction's silhouettes) | 'coherence' (the views' silhouettes against each other, no category prior) | 'auto' "
+                   "(COLMAP, shape or coherence, whichever explains the images best; else uncalibrated): use the calibrated route")
     p.add_argument("--mask", choices=["auto", "alpha", "uniform", "grabcut", "none"], default="auto", help="how to separate object and background")
     p.add_argument("--masks", metavar="DIR", help="the objects' own masks: a folder of mask images matched to the images by name "
                    "(DIR/a.png for a.jpg or a.png; any non-zero pixel is object); COLMAP extracts features inside them only")
