@@ -289,6 +289,26 @@ def colmap_explains_silhouettes(masks: torch.Tensor, cams: Cameras, index: Seque
     return check["coherence"] >= COLMAP_MIN_COHERENCE, check
 
 
+def calibrated_reconstructor(model: Any, images: torch.Tensor, masks: torch.Tensor | None = None, bf16: bool = True):
+    """The calibrated route as a :data:`calib.coherence_poses.Reconstructor` for :func:`calib.coherence_poses.alternate`.
+
+    Args:
+        model: a calibrated (LSM-Ctx-Fusion) model; images: ``(V, 3, S, S)`` the network input
+            views; masks: ``(V, S, S)`` their silhouettes (for a model that takes them).
+
+    Returns:
+        ``cameras (V,) → (probabilities (R, R, R), placement)`` on the model's default grid in
+        the cameras' frame (no prior: the frame is the cameras' own).
+    """
+    from p2v.reconstruct import reconstruct_calibrated
+
+    def run(cams: Cameras):
+        rec = reconstruct_calibrated(model, images, cams, bf16=bf16, masks=None if masks is None else masks[:, None].float())
+        return torch.as_tensor(np.asarray(rec.probabilities)), rec.placement
+
+    return run
+
+
 def choose_by_check(candidates: Sequence[tuple[str, Cameras, Sequence[int]]], masks: torch.Tensor, pairs: Sequence[Any] = (), options: Any = None, margin: float = AUTO_MARGIN) -> tuple[int, list[str], dict]:
     """The ``--poses auto`` decision: the candidates' cameras scored against the images.
 

@@ -210,3 +210,27 @@ def test_compare_has_a_calibrated_coherence_row(checkpoints, tmp_path):
     four = row["4"]
     assert four["pose_branches"] == {"coherence": 1} and four["failed_poses"] == 0 and 0 <= four["iou"] <= 1
     assert 0 <= four["rotation_error_deg_median"] <= 180 and four["pose_seconds_per_object"] > 0
+
+
+def test_alternation_with_a_reconstruction_pulls_a_wrong_view_back(l_shape):
+    """The hook: a reconstruction (here the exact voxels, in the cameras' frame) refines the poses with coherence."""
+    from calib.coherence_poses import CoherencePoseResult, alternate
+    from p2v.grid import GridPlacement
+
+    masks, cams = l_shape
+    off = cameras([10.0, 55.0, 138.0, 190.0, 250.0, 320.0])  # view 2 8° off
+    grid = GridPlacement(32)
+    c = grid.centers()
+    occ = torch.zeros(32, 32, 32)
+    for ctr, h in L_SHAPE:
+        occ = torch.maximum(occ, ((c - torch.tensor(ctr)).abs() <= torch.tensor(h) + 0.5 / 32).all(-1).float())
+    calls = []
+
+    def reconstruct(cm: Cameras):
+        calls.append(len(cm))
+        return occ, grid
+
+    out = alternate(masks, CoherencePoseResult(off, silhouette_coherence(masks, off), [], {}), reconstruct, rounds=1)
+    err = relative_rotation_deg(out.cameras.R, cams.R)
+    assert calls == [6] and out.report["alternation"]["kept"]
+    assert float(err[2]) < 6.0 and float(err.max()) < 8.0, err  # measured: 8° → 2.3°, the others within 5.2°
