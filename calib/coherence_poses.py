@@ -97,7 +97,10 @@ class CoherencePoseOptions:
             by the number of views) beside the mean coherence.
         feature_tolerance_deg: the rotation disagreement at which a pair's agreement falls to 1/e.
         refine_hypotheses: distinct hypotheses refined (best coarse scores; their mirrors too).
-        refine_steps, refine_lr: Adam steps and learning rate of the refinement (0: coarse only).
+        refine: ``"local"``: coordinate pattern search on the ranking's measure
+            (:func:`_local_search`, steps ``local_steps_deg``); ``"adam"``: Adam on the bilinear
+            measure (``refine_steps``, ``refine_lr``; several times slower); ``"none"``.
+        refine_steps, refine_lr: Adam steps and learning rate (``refine="adam"``, and :func:`alternate`).
         refine_dof: ``"full"``: azimuth, elevation, roll, distance and an image-plane offset;
             ``"look_at"``: no roll, no offset (cameras looking at the object's centre).
         refine_ray_size, refine_depth_samples: resolutions of the refinement, the ranking and
@@ -126,6 +129,8 @@ class CoherencePoseOptions:
     feature_weight: float = 0.1
     feature_tolerance_deg: float = 15.0
     refine_hypotheses: int = 1
+    refine: str = "local"
+    local_steps_deg: tuple[float, ...] = (4.0, 2.0, 1.0)
     refine_steps: int = 25
     refine_lr: float = 0.01
     refine_dof: str = "full"
@@ -256,7 +261,8 @@ class _Views:
             flattened; dt_img ``(V, 1, S, S)`` the images; cap: misses are capped at this many pixels.
         f, c: ``(V, 2)`` focal and principal point at ``size``.
         dirs: ``(V, N, 3)`` camera-frame directions ``(x/z, y/z, 1)`` of each view's foreground
-            rays (pixels of the masks at the ray size), padded; valid ``(V, N)``; count ``(V,)``.
+            rays (one per occupied cell of the ray grid, :func:`_rays`), padded; valid ``(V, N)``;
+            count ``(V,)``.
     """
 
     dt: Tensor
@@ -598,6 +604,43 @@ def _search(state: _State, order: Sequence[int], options: CoherencePoseOptions) 
     return score
 
 
+def _local_search(state: _State, options: CoherencePoseOptions, free: Tensor) -> float:
+    """Coordinate pattern search around the current cameras: each view in turn tries ± a step in
+    every free parameter (the others fixed), steps halving from ``local_steps_deg[0]``.
+
+    Cheap where Adam on the bilinear measure is not (no autograd: one batched scan per view),
+    and it optimises the ranking's own measure. Returns the final score.
+    """
+    v = state.params.shape[0]
+    lo, hi = (math.radians(x) for x in options.elevation_range_deg)
+    dlo, dhi = (math.log(x) for x in options.distance_range)
+    score = state.score(range(v))
+    for step_deg in options.local_steps_deg:
+        a = math.radians(step_deg)
+        deltas = torch.tensor([a, a, a, 0.02 * step_deg, 0.005 * step_deg, 0.005 * step_deg])  # az, el, roll (rad), log d, offsets
+        for _ in range(options.passes):
+            changed = False
+            for k in range(v):
+                dims = [d for d in range(6) if free[k, d] > 0]
+                if not dims:
+                    continue
+                cand = state.params[k].expand(2 * len(dims), 6).clone()
+                for n, d in enumerate(dims):
+                    cand[2 * n, d] += deltas[d]
+                    cand[2 * n + 1, d] -= deltas[d]
+                cand[:, 1] = cand[:, 1].clamp(lo, hi)
+                cand[:, 3] = (cand[:, 3] - state.params[0, 3]).clamp(dlo, dhi) + state.params[0, 3]
+                cand[:, 4:] = cand[:, 4:].clamp(-0.15, 0.15)
+                sc = state.scan(k, cand, range(v))
+                best = int(sc.argmax())
+                if float(sc[best]) > score + 1e-5:
+                    state.set(k, cand[best])
+                    score, changed = float(sc[best]), True
+            if not changed:
+                break
+    return score
+
+
 # --------------------------------------------------------------------------- bilinear coherence (refinement)
 
 
@@ -664,6 +707,8 @@ def _refine(params: Tensor, views: _Views, radius: float, options: CoherencePose
 
 
 def _check_inputs(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions) -> tuple[Tensor, Tensor]:
+    if options.refine not in ("local", "adam", "none"):
+        raise CoherencePoseError(f"refine must be 'local', 'adam' or 'none', got {options.refine!r}")
     if options.refine_dof not in ("full", "look_at"):
         raise CoherencePoseError(f"refine_dof must be 'full' or 'look_at', got {options.refine_dof!r}")
     if masks.ndim != 3:
@@ -856,13 +901,22 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
         free[:, 2] = 0.0
         free[:, 4:] = 0.0
     refine_views = _prepare(masks, K, options, options.refine_ray_size)
-    refined = _refine(params, refine_views, radius, options, free, pairs) if options.refine_steps > 0 else params
+    if options.refine == "adam" and options.refine_steps > 0:
+        refined = list(_refine(params, refine_views, radius, options, free, pairs))
+    elif options.refine == "local":
+        refined = []
+        for p in params:
+            st = _State(refine_views, p, radius, options.refine_depth_samples, pairs, options)
+            _local_search(st, options, free)
+            refined.append(st.params.clone())
+    else:
+        refined = list(params)
 
     # 3. rank by score (a refined hypothesis replaces its start only where it scores higher)
     ranked = []
     for b, (p0, origin) in enumerate(picked):
         best_b = None
-        for p in ([refined[b], p0] if options.refine_steps > 0 else [p0]):
+        for p in [refined[b], p0]:
             st = _State(refine_views, p, radius, options.refine_depth_samples, pairs, options)
             coh, feat = st.coherence(range(v)), float(st._features(st.R, range(v)))
             if best_b is None or float(coh.mean()) + feat > float(best_b[1].mean()) + best_b[3] + 1e-6:
