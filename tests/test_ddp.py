@@ -213,7 +213,7 @@ def test_torchrun_cli_trains_pix2vox_f_without_stride_warnings(ddp_root, tmp_pat
     # The CPU kind whose choices are float32 and channels-last for both convolution families
     # (p2v.cpu), whatever this machine's kind.
     env = {**os.environ, "OMP_NUM_THREADS": "1", "P2V_CPU_KIND": "avx512"}
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "best validation IoU" in proc.stdout
     assert "Grad strides do not match" not in proc.stderr, proc.stderr[-3000:]
