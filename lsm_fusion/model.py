@@ -78,6 +78,13 @@ class LSMConfig:
         hull_footprint: sample the silhouettes grown by half a voxel's footprint
             (:func:`calib.hull.dilate_to_footprint`): a voxel counts as inside a silhouette
             when its projection touches it, so thin parts and rims survive the hull.
+        prior_gate: with ``prior_input`` and ``hull_input``: a sample's prior is used only when
+            at least this fraction of its occupancy mass lies inside the visual hull (the
+            product of the sampled silhouettes); below it the prior contradicts the
+            silhouettes (an object unlike the categories Pix2Vox++ learnt) and the sample is
+            reconstructed as without one. 0 (the default) always uses it. An inference
+            choice: the model is trained with the prior dropped at random, so both modes are
+            trained.
     """
 
     encoder: str = "unet"
@@ -94,6 +101,7 @@ class LSMConfig:
     hull_input: bool = False
     prior_input: bool = False
     hull_footprint: bool = False
+    prior_gate: float = 0.0
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -104,6 +112,10 @@ class LSMConfig:
             raise ValueError(f"resolution must be one of {RESOLUTIONS}, got {self.resolution}")
         if self.image_size <= 0 or self.image_size % 16:
             raise ValueError(f"image_size must be a positive multiple of 16, got {self.image_size}")
+        if not 0.0 <= self.prior_gate <= 1.0:
+            raise ValueError(f"prior_gate must be in [0, 1], got {self.prior_gate}")
+        if self.prior_gate > 0 and not (self.prior_input and self.hull_input):
+            raise ValueError("prior_gate needs prior_input and hull_input")
         if self.unet3d_channels is not None:
             object.__setattr__(self, "unet3d_channels", tuple(int(c) for c in self.unet3d_channels))
 
@@ -143,6 +155,20 @@ class LSMConfig:
         return LSMConfig(**d)
 
 
+def prior_containment(prior: Tensor, hull: Tensor) -> Tensor:
+    """``(B,)``: the fraction of each prior's occupancy mass (``(B, R, R, R)`` probabilities) inside
+    ``hull`` (``(B, R, R, R)`` in [0, 1], the visual hull of the silhouettes).
+
+    The true object lies inside its visual hull (with footprint sampling, up to a few per
+    cent of its voxels), so a prior that puts much of its mass outside contradicts the
+    silhouettes. 1 for an empty prior.
+    """
+    p = prior.float().clamp(0, 1)
+    mass = p.flatten(1).sum(1)
+    inside = (p * hull.float()).flatten(1).sum(1)
+    return torch.where(mass > 0, inside / mass.clamp_min(1e-6), torch.ones_like(mass))
+
+
 @dataclass
 class LSMOutput:
     """What :class:`LSMFusionNet` returns.
@@ -152,11 +178,17 @@ class LSMOutput:
         volume: ``(B, R, R, R)`` occupancy probabilities, ``sigmoid(logits)``.
         weights: ``(B, V, 1, R, R, R)`` per-voxel view weights of ``mctx``/``ctx`` (sum 1
             over V), ``None`` for ``gru`` and ``avg``.
+        prior_used: ``(B,)`` bool, whether each sample's prior entered (``prior_input``:
+            given and not gated out, ``LSMConfig.prior_gate``); ``None`` otherwise.
+        prior_containment: ``(B,)`` the fraction of each prior's occupancy mass inside the
+            visual hull (``prior_input`` with ``hull_input`` and a prior given); ``None`` otherwise.
     """
 
     logits: Tensor
     volume: Tensor
     weights: Tensor | None
+    prior_used: Tensor | None = None
+    prior_containment: Tensor | None = None
 
 
 class LSMFusionNet(nn.Module):
@@ -216,24 +248,34 @@ class LSMFusionNet(nn.Module):
         cfg = self.config
         fused, weights, samples = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
         extras = []
+        hull = used = containment = None
         if cfg.hull_input:
             b, v = images.shape[:2]
             s = samples.reshape(b, v, *samples.shape[1:])
-            extras += [2.0 * s.mean(dim=1) - 1.0, 2.0 * s.prod(dim=1) - 1.0]
+            hull = s.prod(dim=1)
+            extras += [2.0 * s.mean(dim=1) - 1.0, 2.0 * hull - 1.0]
         if cfg.prior_input:
             if prior is None:
                 extras.append(torch.zeros_like(fused[:, :1]))
+                used = torch.zeros(fused.shape[0], dtype=torch.bool, device=fused.device)
             else:
                 if tuple(prior.shape) != (fused.shape[0],) + tuple(fused.shape[2:]):
                     raise ValueError(f"prior must be {(fused.shape[0],) + tuple(fused.shape[2:])}, got {tuple(prior.shape)}")
                 p = prior.to(fused.dtype).clamp(0.01, 0.99)
-                extras.append(torch.logit(p).unsqueeze(1) / 4.0)
+                channel = torch.logit(p) / 4.0
+                used = torch.ones(fused.shape[0], dtype=torch.bool, device=fused.device)
+                if hull is not None:
+                    containment = prior_containment(prior, hull)
+                    if cfg.prior_gate > 0:
+                        used = containment >= cfg.prior_gate
+                        channel = torch.where(used.view(-1, 1, 1, 1), channel, torch.zeros_like(channel))
+                extras.append(channel.unsqueeze(1))
         if extras:
             extra = torch.cat([e if e.ndim == 5 else e.unsqueeze(1) for e in extras], dim=1).to(fused.dtype)
             logits = self.unet3d(torch.cat([fused, extra], dim=1)) + 10.0 * self.grid_skip(extra)[:, 0]
         else:
             logits = self.unet3d(fused)
-        return LSMOutput(logits=logits, volume=torch.sigmoid(logits), weights=weights)
+        return LSMOutput(logits=logits, volume=torch.sigmoid(logits), weights=weights, prior_used=used, prior_containment=containment)
 
     def fused_grid(
         self,

@@ -549,6 +549,8 @@ def reconstruct(
     rec, masks_used, cams_used, assessed, shown_info = out
     report["seconds"] = time.perf_counter() - t0
     report["mask"] = shown_info
+    if "prior" in rec.info:  # a calibrated model that takes the uncalibrated prior: whether it did
+        report["prior"] = rec.info["prior"]
     rec.report, rec.images, rec.names, rec.threshold = report, views.shown, names, threshold
     if rec.colmap_similarity is not None and rec.colmap_points is not None and len(rec.colmap_points):
         _sparse_point_fit(rec)

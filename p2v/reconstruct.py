@@ -208,7 +208,25 @@ def reconstruct_calibrated(
             **extra,
         )
     prob = out.volume[0].float().cpu().numpy()
-    return Reconstruction(prob, placement, "calibrated", {"views": int(images.shape[0])})
+    info: dict = {"views": int(images.shape[0])}
+    if getattr(net.config, "prior_input", False):
+        info["prior"] = prior_note(out, getattr(net.config, "prior_gate", 0.0), given=prior is not None)
+    return Reconstruction(prob, placement, "calibrated", info)
+
+
+def prior_note(out, gate: float, given: bool) -> dict:
+    """What report.json says of the uncalibrated prior of a calibrated model: given, used, why not."""
+    used = bool(out.prior_used[0]) if getattr(out, "prior_used", None) is not None else given
+    note: dict = {"given": given, "used": used}
+    c = getattr(out, "prior_containment", None)
+    if c is not None:
+        note["containment"] = round(float(c[0]), 4)
+        note["gate"] = gate
+    if not given:
+        note["reason"] = "no prior in these cameras' frame (only the data set's cameras and shape-prior poses share Pix2Vox++'s frame)"
+    elif not used:
+        note["reason"] = f"gated out: {note['containment']:.0%} of its occupancy lies inside the visual hull (< {gate:.0%}), it contradicts the silhouettes"
+    return note
 
 
 # ----------------------------------------------------------------------------- self-assessment

@@ -332,6 +332,11 @@ def build_report_html(
         facts.append(("sparse points within one voxel of the surface", f"{100 * report['sparse_points_within_one_voxel']:.1f} %"))
     if isinstance(report.get("seconds"), (int, float)):
         facts.append(("reconstruction (s)", f"{report['seconds']:.2f}"))
+    prior = report.get("prior") or {}
+    if prior:
+        used = "used" if prior.get("used") else "not used" + (f" ({prior['reason']})" if prior.get("reason") else "")
+        share = f"; {100 * prior['containment']:.0f} % of it inside the visual hull" if isinstance(prior.get("containment"), (int, float)) and prior.get("used") else ""
+        facts.append(("uncalibrated prior (Pix2Vox++)", used + share))
     facts.append(("grid", f"{placement.resolution}³, {int(occupied.sum())} voxels at p ≥ {threshold:g}"))
     calibrated = route.startswith("calibrated")
     reason = report.get("fallback_reason") or (None if calibrated else report.get("pose_reason"))

@@ -23,6 +23,7 @@ def main() -> None:
     ap.add_argument("--route", required=True, choices=["uncalibrated", "calibrated"])
     ap.add_argument("--test-iou", type=json.loads, default=None, help='JSON {"views": iou}, e.g. \'{"1": 0.41}\'')
     ap.add_argument("--note", default="")
+    ap.add_argument("--prior-gate", type=float, default=None, help="calibrated: LSMConfig.prior_gate of the shipped model (scripts/bench_prior_gate.py chooses it)")
     args = ap.parse_args()
 
     from p2v.checkpoint import BUNDLED, WEIGHTS_DIR, load_checkpoint, save_checkpoint
@@ -30,6 +31,13 @@ def main() -> None:
     model, meta = load_checkpoint(args.checkpoint)
     if meta["route"] != args.route:
         raise SystemExit(f"checkpoint is of the {meta['route']} route, not {args.route}")
+    if args.prior_gate is not None:
+        import dataclasses
+
+        if args.route != "calibrated":
+            raise SystemExit("--prior-gate is for calibrated models")
+        model.config = dataclasses.replace(model.config, prior_gate=args.prior_gate)  # validated by LSMConfig
+        meta["model_config"] = model.config.to_dict()
     train_cfg = dict(meta.get("train_config", {}))
     for key in ("data", "out", "init_from"):  # keep no paths of the training machine
         if train_cfg.get(key):

@@ -95,6 +95,8 @@ def test_calibrated_route_with_cameras_object(models):
     torch.testing.assert_close(rec.cameras.R, cams.R)  # the cameras used, as given (original pixels, grid frame)
     sa = rec.report["self_assessment"]
     assert sa["pose"] == "the cameras used" and all(0.0 <= v["agreement"] <= 1.0 for v in sa["views"])
+    # the model takes the uncalibrated prior; cameras from a file are not in its frame, so it ran without
+    assert rec.report["prior"]["given"] is False and rec.report["prior"]["used"] is False and "frame" in rec.report["prior"]["reason"]
     # a calibrated model given as model= is taken as the calibrated one
     again = p2v.reconstruct([_rgba(p) for p in views], poses=cams, model=models["calibrated"], assess=False)
     np.testing.assert_allclose(again.probabilities, rec.probabilities, atol=1e-6)

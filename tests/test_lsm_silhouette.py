@@ -233,3 +233,48 @@ def test_footprint_hull_contains_the_voxelised_object():
         occ = carve(*args, footprint=fp).occupancy()
         recall[fp] = float((occ & gt).sum() / gt.sum())
     assert recall[False] < 0.85 < 0.97 < recall[True]
+
+
+def test_prior_containment_measures_the_mass_inside_the_hull():
+    from lsm_fusion.model import prior_containment
+
+    hull = torch.zeros(3, 32, 32, 32)
+    hull[:, 8:24, 8:24, 8:24] = 1.0
+    prior = torch.zeros(3, 32, 32, 32)
+    prior[0, 10:20, 10:20, 10:20] = 0.9  # inside
+    prior[1, 0:4, 0:4, 0:4] = 1.0  # outside
+    prior[2, 4:12, 8:24, 8:24] = 1.0  # half in: x 4..8 out, 8..12 in
+    c = prior_containment(prior, hull)
+    torch.testing.assert_close(c, torch.tensor([1.0, 0.0, 0.5]))
+    assert float(prior_containment(torch.zeros(1, 32, 32, 32), hull[:1])) == 1.0  # no mass: nothing contradicts
+
+
+def test_prior_gate_drops_a_prior_that_contradicts_the_silhouettes():
+    """Gated model: a prior outside the hull is treated as absent, one inside as given; the flags say which."""
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="prior_gate needs"):
+        LSMConfig(**SMALL, prior_input=True, prior_gate=0.5)
+    with pytest.raises(ValueError, match="prior_gate must be"):
+        LSMConfig(**SMALL, prior_input=True, hull_input=True, prior_gate=1.5)
+    cfg = LSMConfig(**SMALL, prior_input=True, hull_input=True)
+    model = LSMFusionNet(cfg).eval()
+    torch.nn.init.normal_(model.grid_skip.weight)
+    gated = LSMFusionNet(LSMConfig(**{**cfg.to_dict(), "prior_gate": 0.8})).eval()
+    gated.load_state_dict(model.state_dict())
+    b = _batch(b=2)
+    b["masks"] = torch.ones_like(b["masks"])
+    b["masks"][..., :24, :] = 0.0  # the hull leaves out what projects into the upper part of every view
+    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    with torch.no_grad():
+        prior = torch.zeros(2, 32, 32, 32)
+        prior[0, 12:20, 12:20, 12:20] = 1.0  # the middle of the grid: inside every view's silhouette
+        prior[1] = 1.0  # everything: much of it outside the hull
+        plain = model(*args, masks=b["masks"], prior=prior)
+        none = model(*args, masks=b["masks"])
+        out = gated(*args, masks=b["masks"], prior=prior)
+    assert float(plain.prior_containment[0]) > 0.99 and float(plain.prior_containment[1]) < 0.8
+    assert plain.prior_used.tolist() == [True, True] and out.prior_used.tolist() == [True, False]
+    assert none.prior_used.tolist() == [False, False] and none.prior_containment is None
+    torch.testing.assert_close(out.logits[0], plain.logits[0])
+    torch.testing.assert_close(out.logits[1], none.logits[1])
+    assert float((plain.logits[1] - none.logits[1]).abs().max()) > 1e-3

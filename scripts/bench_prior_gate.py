@@ -1,0 +1,195 @@
+"""When does the uncalibrated prior help the calibrated route? The prior gate, chosen and measured.
+
+A calibrated checkpoint with ``prior_input`` and ``hull_input`` reconstructs every object of
+each set twice, with Pix2Vox++'s reconstruction as its prior and without it, at each view
+count, and records per object the prior's *containment* (the fraction of its occupancy mass
+inside the visual hull of the silhouettes, :func:`lsm_fusion.model.prior_containment`: the
+true object lies inside its hull, a prior that sticks out contradicts the silhouettes) and
+both IoUs@0.3.
+
+The gate threshold (``LSMConfig.prior_gate``: the prior is used only when its containment
+reaches it) is chosen on the ``--select`` set alone (a validation split of the training
+data: categories and shape families the model trained on) as the value that maximises the
+mean IoU over its view counts; the other sets only report what that threshold gives them
+beside always, never and the per-object oracle. Inputs only: containment needs no ground
+truth.
+
+    python scripts/bench_prior_gate.py --checkpoint p2v/weights/lsm-ctx-fusion-32 \\
+        --select data/train:val --sets cats=data/eval_cats heldout=data/eval_heldout ood=data/eval_ood \\
+        --views 1 2 3 4 5 8 --out docs/results/prior_gate
+
+Writes ``OUT.json`` (per set and view count: means with, without, gated and oracle; the share
+of objects gated out; per object the records) and ``OUT.png`` (IoU gain from the prior against
+containment, per set, with the threshold).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _parse_root(spec: str, default_split: str) -> tuple[str, str]:
+    root, sep, split = spec.rpartition(":")
+    if not sep or "/" in split or not split:
+        return spec, default_split
+    return root, split
+
+
+def measure(model, prior, root: str, split: str, views: list[int], max_per_category: int | None, progress: bool = True) -> list[dict[str, Any]]:
+    """Per object: taxonomy, id, and per view count containment, IoU@0.3 with and without the prior."""
+    import torch
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from p2v.data.augment import Preprocess
+    from p2v.data.r2n2 import R2N2Dataset, collate
+    from p2v.metrics import iou
+
+    ds = R2N2Dataset(root, split=split, n_views=max(views), resolution=model.config.resolution, preprocess=Preprocess(train=False), random_views=False, max_objects_per_category=max_per_category)
+    records = []
+    loader = DataLoader(ds, batch_size=1, shuffle=False, num_workers=0, collate_fn=collate)
+    for batch in tqdm(loader, desc=f"{Path(root).name}:{split}", disable=not progress):
+        rec: dict[str, Any] = {"taxonomy_id": batch["taxonomy_id"][0], "model_id": batch["model_id"][0], "views": {}}
+        gt = batch["voxels"].float()
+        for v in views:
+            args = [batch[k][:, :v] for k in ("images", "K", "R", "t", "image_size")] + [batch["grid_translate"], batch["grid_scale"]]
+            masks = batch["masks"][:, :v]
+            with torch.inference_mode():
+                p = prior(batch["images"][:, :v])
+                with_p = model(*args, masks=masks, prior=p)
+                without = model(*args, masks=masks, prior=None)
+            rec["views"][v] = {
+                "containment": float(with_p.prior_containment[0]),
+                "with": float(iou(with_p.volume.float(), gt, thresholds=(0.3,))[0, 0]),
+                "without": float(iou(without.volume.float(), gt, thresholds=(0.3,))[0, 0]),
+            }
+        records.append(rec)
+    return records
+
+
+def gated(records: list[dict[str, Any]], v: int, tau: float) -> float:
+    vals = [r["views"][v]["with"] if r["views"][v]["containment"] >= tau else r["views"][v]["without"] for r in records]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def choose_threshold(records: list[dict[str, Any]], views: list[int], grid: np.ndarray) -> float:
+    """The threshold with the highest mean IoU over ``views`` (ties: the lowest, the prior kept most)."""
+    scores = [np.mean([gated(records, v, t) for v in views]) for t in grid]
+    return float(grid[int(np.argmax(scores))])
+
+
+def summarise(records: list[dict[str, Any]], views: list[int], tau: float) -> dict[str, Any]:
+    out = {}
+    for v in views:
+        rows = [r["views"][v] for r in records]
+        out[v] = {
+            "with_prior": float(np.mean([r["with"] for r in rows])),
+            "without_prior": float(np.mean([r["without"] for r in rows])),
+            "gated": gated(records, v, tau),
+            "oracle": float(np.mean([max(r["with"], r["without"]) for r in rows])),
+            "share_gated_out": float(np.mean([r["containment"] < tau for r in rows])),
+            "containment_median": float(np.median([r["containment"] for r in rows])),
+        }
+    return out
+
+
+def plot(results: dict[str, Any], views: list[int], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sets = list(results["sets"])
+    fig, axes = plt.subplots(1, len(sets), figsize=(4.2 * len(sets), 3.6), squeeze=False, sharey=True)
+    cmap = plt.get_cmap("viridis")
+    for ax, name in zip(axes[0], sets):
+        recs = results["sets"][name]["records"]
+        for i, v in enumerate(views):
+            x = [r["views"][str(v)]["containment"] if str(v) in r["views"] else r["views"][v]["containment"] for r in recs]
+            y = [(r["views"].get(str(v)) or r["views"][v])["with"] - (r["views"].get(str(v)) or r["views"][v])["without"] for r in recs]
+            ax.scatter(x, y, s=8, color=cmap(i / max(len(views) - 1, 1)), label=f"{v} view{'s' if v > 1 else ''}", alpha=0.7)
+        ax.axvline(results["threshold"], color="k", lw=1, ls="--")
+        ax.axhline(0, color="grey", lw=0.5)
+        ax.set_title(name)
+        ax.set_xlabel("prior mass inside the visual hull")
+    axes[0][0].set_ylabel("IoU@0.3 with prior − without")
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"prior gate: used where containment ≥ {results['threshold']:.2f} (chosen on {results['select']['name']})", fontsize=10)
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", default=None, help="calibrated checkpoint with prior_input and hull_input (default: the bundled one)")
+    ap.add_argument("--select", required=True, help="ROOT[:SPLIT] the threshold is chosen on (default split: val)")
+    ap.add_argument("--sets", nargs="*", default=[], help="NAME=ROOT[:SPLIT] sets reported with that threshold (default split: test)")
+    ap.add_argument("--views", type=int, nargs="+", default=[1, 2, 3, 4, 5, 8])
+    ap.add_argument("--max-objects-per-category", type=int, default=None)
+    ap.add_argument("--select-max-objects-per-category", type=int, default=6)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", required=True, help="output stem (OUT.json, OUT.png)")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from p2v.checkpoint import load_checkpoint, resolve_model
+    from p2v.cpu import describe
+    from p2v.io import write_json
+    from p2v.models.inference import inference_model
+    from p2v.routes import UncalibratedPrior
+
+    torch.set_num_threads(args.threads)
+    net, meta = load_checkpoint(resolve_model(args.checkpoint, "calibrated"))
+    cfg = net.config
+    if not (getattr(cfg, "prior_input", False) and getattr(cfg, "hull_input", False)):
+        raise SystemExit(f"{args.checkpoint}: needs a calibrated model with prior_input and hull_input")
+    if cfg.prior_gate:
+        raise SystemExit(f"{args.checkpoint} already gates its prior (prior_gate={cfg.prior_gate}); measure the ungated model")
+    model = inference_model(net, "cpu", bf16=False)
+    prior = UncalibratedPrior(None, "cpu")
+    t0 = time.perf_counter()
+    sel_root, sel_split = _parse_root(args.select, "val")
+    sel = measure(model, prior, sel_root, sel_split, args.views, args.select_max_objects_per_category)
+    grid = np.round(np.arange(0.50, 1.0001, 0.01), 2)
+    tau = choose_threshold(sel, args.views, grid)
+    results: dict[str, Any] = {
+        "checkpoint": args.checkpoint or "bundled",
+        "machine": describe(),
+        "views": args.views,
+        "threshold": tau,
+        "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau), "records": sel},
+        "sets": {},
+        "note": "IoU@0.3, data set's cameras; containment = prior mass inside the visual hull of the silhouettes (inputs only)",
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for item in args.sets:
+        name, _, spec = item.partition("=")
+        root, split = _parse_root(spec, "test")
+        recs = measure(model, prior, root, split, args.views, args.max_objects_per_category)
+        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau), "records": recs}
+        results["seconds"] = time.perf_counter() - t0
+        write_json(out.with_suffix(".json"), results)
+    results["seconds"] = time.perf_counter() - t0
+    write_json(out.with_suffix(".json"), results)
+    results_plot = {**results, "sets": {results["select"]["name"]: {"records": sel}, **results["sets"]}}
+    plot(results_plot, args.views, out.with_suffix(".png"))
+    print(f"threshold {tau:.2f} (chosen on {results['select']['name']})")
+    for name, entry in [(results["select"]["name"], results["select"])] + list(results["sets"].items()):
+        s = entry["summary"]
+        print(f"{name}: " + "  ".join(f"{v}v with {s[v]['with_prior']:.3f} without {s[v]['without_prior']:.3f} gated {s[v]['gated']:.3f} (out {s[v]['share_gated_out']:.0%})" for v in args.views))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
