@@ -17,7 +17,6 @@ from collections import OrderedDict
 
 import torch
 import torch.nn.functional as F
-import torchvision
 from torch import Tensor, nn
 
 
@@ -78,7 +77,7 @@ class ImageUNet(nn.Module):
 class ResNetStem(nn.Module):
     """Pix2Vox++'s ResNet-18 stem (``conv1 … layer1``) as an LSM image encoder.
 
-    ``(N, 3, H, W) -> (N, out_channels, H/2, W/2)``: torchvision ``resnet18(weights=None)``
+    ``(N, 3, H, W) -> (N, out_channels, H/2, W/2)``: ResNet-18 (:mod:`p2v.models.resnet`)
     through ``layer1`` gives 64 × H/4 × W/4; a 1×1 conv maps to ``out_channels`` and a
     bilinear 2× upsampling restores LSM's half resolution. Child names under ``backbone``
     are torchvision's, so a torchvision state dict loads key for key (``strict=False``).
@@ -88,17 +87,19 @@ class ResNetStem(nn.Module):
 
     def __init__(self, out_channels: int = 32, in_channels: int = 3):
         super().__init__()
-        # weights=None: never download; there is no internet at run time (FACTS §5).
-        resnet = torchvision.models.resnet18(weights=None)
+        from p2v.models.resnet import resnet_layers
+
+        # Never downloaded: there is no internet at run time (FACTS §5).
+        resnet = resnet_layers("resnet18", stages=("layer1",))
         if in_channels != 3:
             # Extra input channels (the silhouette) after RGB; their weights start at zero, so
             # RGB weights (ImageNet, an earlier checkpoint) keep their meaning.
-            rgb = resnet.conv1.weight.data
-            resnet.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
+            rgb = resnet["conv1"].weight.data
+            resnet["conv1"] = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
             with torch.no_grad():
-                resnet.conv1.weight.zero_()
-                resnet.conv1.weight[:, :3] = rgb
-        self.backbone = nn.Sequential(OrderedDict((k, getattr(resnet, k)) for k in self.LAYERS))
+                resnet["conv1"].weight.zero_()
+                resnet["conv1"].weight[:, :3] = rgb
+        self.backbone = nn.Sequential(OrderedDict((k, resnet[k]) for k in self.LAYERS))
         self.project = nn.Conv2d(64, out_channels, kernel_size=1)
         self.out_channels = out_channels
 

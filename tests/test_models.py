@@ -336,3 +336,41 @@ def test_backbone_weights_errors(tmp_path):
     torch.save({**resnet_state, "conv1.weight": torch.zeros(64, 3, 3, 3)}, wrong)
     with pytest.raises(P2VError, match=r"conv1\.weight"):
         build_model("F", backbone_weights=wrong)
+
+
+@pytest.mark.parametrize("name", ["resnet18", "resnet50"])
+def test_own_resnet_is_torchvisions(name):
+    """p2v.models.resnet: torchvision's keys, shapes, module types and outputs, and its initialisation's statistics."""
+    from p2v.models.resnet import resnet_layers
+
+    tv = getattr(torchvision.models, name)(weights=None).eval()
+    own = torch.nn.Sequential(resnet_layers(name)).eval()
+    tv_state = {k: v for k, v in tv.state_dict().items() if not k.startswith("fc.")}
+    assert {k: tuple(v.shape) for k, v in own.state_dict().items()} == {k: tuple(v.shape) for k, v in tv_state.items()}
+    own_types = {k: type(m).__name__ for k, m in own.named_modules() if k}
+    tv_types = {k: type(m).__name__ for k, m in tv.named_modules() if k and not k.startswith(("avgpool", "fc"))}
+    assert own_types == tv_types
+    for k, v in own.state_dict().items():  # Kaiming fan-out init: the same spread
+        if k.endswith("conv1.weight") or k.endswith("conv2.weight"):
+            assert abs(float(v.std()) / float(tv_state[k].std()) - 1) < 0.15, k
+    own.load_state_dict(tv_state)
+    x = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        ref = torch.nn.Sequential(*[getattr(tv, k) for k in ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4")])(x)
+        torch.testing.assert_close(own(x), ref)
+    with pytest.raises(ValueError, match="prefix"):
+        resnet_layers(name, stages=("layer2",))
+
+
+def test_commands_start_without_torchvision():
+    """The project's own ResNet: building both bundled networks imports no torchvision (nor torch._dynamo)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from p2v.checkpoint import load_checkpoint, bundled_weights; "
+        "[load_checkpoint(bundled_weights(r)) for r in ('uncalibrated', 'calibrated')]; "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'torchvision' or m.startswith('torch._dynamo')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    assert out.stdout.strip() == "[]", out.stdout[-500:]

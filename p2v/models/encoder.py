@@ -16,7 +16,6 @@ from collections import OrderedDict
 from pathlib import Path
 
 import torch
-import torchvision
 from torch import Tensor, nn
 
 from p2v.errors import P2VError
@@ -31,16 +30,18 @@ DROPPED_PREFIXES: tuple[str, ...] = ("layer3.", "layer4.", "fc.")
 
 
 def truncated_resnet(name: str) -> nn.Sequential:
-    """torchvision ``resnet18``/``resnet50`` (random init) cut after ``layer2``.
+    """ResNet-18/50 (random init, :mod:`p2v.models.resnet`: torchvision's modules and names) cut after ``layer2``.
 
     (N, 3, 224, 224) -> (N, C, 28, 28), C = 128 for resnet18, 512 for resnet50. Child names
     are torchvision's, so a torchvision state dict loads into it key for key.
     """
     if name not in BACKBONE_CHANNELS:
         raise ValueError(f"unknown backbone {name!r}; expected one of {sorted(BACKBONE_CHANNELS)}")
-    # weights=None: never download; pretrained weights come from a local file if at all.
-    resnet = getattr(torchvision.models, name)(weights=None)
-    return nn.Sequential(OrderedDict((k, getattr(resnet, k)) for k in KEPT_LAYERS))
+    from p2v.models.resnet import resnet_layers
+
+    # Never downloaded: pretrained weights come from a local file if at all.
+    layers = resnet_layers(name, stages=("layer1", "layer2"))
+    return nn.Sequential(OrderedDict((k, layers[k]) for k in KEPT_LAYERS))
 
 
 def _read_state_dict(path: Path) -> dict[str, Tensor]:

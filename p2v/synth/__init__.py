@@ -14,10 +14,35 @@ The data-set presets (``r2n2``, ``things3d``) live in :mod:`p2v.synth.presets`, 
 ``p2v render`` command in :mod:`p2v.synth.command`.
 """
 
-from p2v.synth.categories import CATEGORIES, HELDOUT_CATEGORIES, OFFICIAL_NAMES, make_object, resolve_categories, resolve_category
-from p2v.synth.raycast import Light, random_light, render_view
-from p2v.synth.shapes import ProceduralObject, voxelize
-from p2v.synth.views import render_object_views, sample_r2n2_metadata
+# Loaded on first use (PEP 562): ``p2v.synth.command`` registers ``p2v render`` for every
+# ``p2v`` command, which must not pay for numpy geometry and torch (through p2v.grid).
+_EXPORTS = {
+    "CATEGORIES": "categories",
+    "HELDOUT_CATEGORIES": "categories",
+    "OFFICIAL_NAMES": "categories",
+    "make_object": "categories",
+    "resolve_categories": "categories",
+    "resolve_category": "categories",
+    "Light": "raycast",
+    "random_light": "raycast",
+    "render_view": "raycast",
+    "ProceduralObject": "shapes",
+    "voxelize": "shapes",
+    "render_object_views": "views",
+    "sample_r2n2_metadata": "views",
+}
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'p2v.synth' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f"p2v.synth.{module}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "CATEGORIES",
