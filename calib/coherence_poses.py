@@ -63,6 +63,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from calib.cameras import R2N2_DISTANCE_SCALE, Cameras, r2n2_intrinsics
+from calib.optim import Adam
 from calib.shape_poses import r2n2_rotation
 from p2v.errors import P2VError
 
@@ -683,7 +684,7 @@ def _refine(params: Tensor, views: _Views, radius: float, options: CoherencePose
     dlo, dhi = (math.log(x) for x in options.distance_range)
     base = params.detach().clone()
     delta = torch.zeros_like(base, requires_grad=True)
-    opt = torch.optim.Adam([delta], lr=options.refine_lr)
+    opt = Adam([delta], lr=options.refine_lr)
     with torch.enable_grad():
         for _ in range(options.refine_steps):
             R, t = pose_from_params(base + delta * free)
@@ -1113,7 +1114,7 @@ def _refine_with_shape(views: _Views, cams: Cameras, prob: Tensor, placement: An
     radius = 0.6 * side * math.sqrt(3.0)
     rot = torch.zeros(v, 3, requires_grad=True)
     trans = torch.zeros(v, 3, requires_grad=True)
-    opt = torch.optim.Adam([rot, trans], lr=options.refine_lr)
+    opt = Adam([rot, trans], lr=options.refine_lr)
     free = torch.ones(v, 1)
     free[0] = 0.0
     n_depth = options.refine_depth_samples

@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from calib.cameras import R2N2_DISTANCE_SCALE, Cameras, r2n2_intrinsics
+from calib.optim import Adam
 from p2v.errors import P2VError
 
 
@@ -349,7 +350,7 @@ def _refine(points, masks_r, f_r, c_r, az, el, logd, options: ShapePoseOptions):
     """Adam on (az, el, roll, log d, offset) of ``B`` hypotheses against their masks ``(B, S, S)``."""
     b = az.shape[0]
     params = [az.clone().requires_grad_(), el.clone().requires_grad_(), torch.zeros(b, requires_grad=True), logd.clone().requires_grad_(), torch.zeros(b, 2, requires_grad=True)]
-    opt = torch.optim.Adam(params, lr=options.refine_lr)
+    opt = Adam(params, lr=options.refine_lr)
     size = options.refine_size
     steps = options.refine_steps
     kernels = [_gaussian(1.5), _gaussian(0.75)]  # coarse to fine

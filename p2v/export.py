@@ -252,19 +252,96 @@ def render_volume_views(
     size: int = 256,
     level: float = DEFAULT_LEVEL,
     radius: float | None = None,
+    center=None,
 ) -> list[np.ndarray]:
     """Pictures ``(size, size, 3) uint8`` of a reconstruction ``prob (R, R, R)`` from ``views``.
 
-    The marching-cubes mesh (:func:`volume_to_mesh`) is drawn by :func:`render_mesh_views`
-    around the centre of the grid's cube; ``radius`` defaults to the cube's half-diagonal
-    (so every reconstruction in the same grid is drawn at the same scale). An empty
-    reconstruction gives white pictures.
+    The surface at ``level`` (the iso-surface of the trilinear interpolation of ``prob``,
+    empty beyond the grid, as :func:`volume_to_mesh` closes its mesh) is ray-cast directly in
+    torch: every pixel's ray is sampled at half a voxel through the occupied voxels' box, the first
+    crossing refined linearly, and shaded like :func:`render_mesh_views` (the same cameras,
+    light and grey) with the field's gradient as the normal. No mesh and no open3d: about a
+    second less per ``p2v reconstruct``. ``radius`` defaults to the cube's half-diagonal (so
+    every reconstruction in the same grid is drawn at the same scale), ``center`` to the
+    cube's centre. An empty reconstruction gives white pictures.
     """
-    mesh = volume_to_mesh(prob, placement, level)
-    center = np.asarray(placement.translate, dtype=np.float64) + placement.scale / 2.0
+    import torch
+    import torch.nn.functional as F
+
+    v = _volume_numpy(prob)
+    _check_placement(v, placement)
+    lo = np.asarray(placement.translate, dtype=np.float64)
+    center = lo + placement.scale / 2.0 if center is None else np.asarray(center, dtype=np.float64)
     if radius is None:
         radius = placement.scale * math.sqrt(3.0) / 2.0
-    return render_mesh_views(mesh, views, size, center, radius)
+    r = v.shape[0]
+    vol = torch.from_numpy(np.ascontiguousarray(v)).float()[None, None]  # (1, 1, X, Y, Z)
+    # d/dx, d/dy, d/dz of the field (index units), sampled with it: the outward normal is -grad.
+    padded = F.pad(vol, (1, 1, 1, 1, 1, 1))
+    grad = torch.cat([
+        (padded[:, :, 2:, 1:-1, 1:-1] - padded[:, :, :-2, 1:-1, 1:-1]),
+        (padded[:, :, 1:-1, 2:, 1:-1] - padded[:, :, 1:-1, :-2, 1:-1]),
+        (padded[:, :, 1:-1, 1:-1, 2:] - padded[:, :, 1:-1, 1:-1, :-2]),
+    ], dim=1)
+    j, i = np.mgrid[0:size, 0:size].astype(np.float64) + 0.5  # pixel centres at i + 0.5 (docs/conventions.md)
+    pix = np.stack([i, j, np.ones_like(i)], -1).reshape(-1, 3)
+    vs = placement.scale / r
+    step = vs / 2.0
+    occupied = np.argwhere(v >= level)
+    images = []
+    for az, el in views:
+        img = np.ones((size * size, 3))
+        if len(occupied):
+            # Rays through the box of the occupied voxels, one voxel wider (the surface lies inside it).
+            blo = lo + (occupied.min(0) - 0.5) * vs
+            bhi = lo + (occupied.max(0) + 1.5) * vs
+            K, R, t, eye = _view_camera(center, radius, az, el, size)
+            dirs = pix @ np.linalg.inv(K).T @ R
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            with np.errstate(divide="ignore", invalid="ignore"):  # slab test
+                inv = 1.0 / dirs
+                t0, t1 = (blo - eye) * inv, (bhi - eye) * inv
+            tnear = np.nanmax(np.minimum(t0, t1), axis=1).clip(0)
+            tfar = np.nanmin(np.maximum(t0, t1), axis=1)
+            rays = np.flatnonzero(tfar > tnear)
+            if len(rays):
+                n = int(math.ceil(float((tfar[rays] - tnear[rays]).max()) / step)) + 2
+                d = torch.from_numpy(dirs[rays]).float()
+                origin = torch.from_numpy((eye - lo) * (2.0 / placement.scale) - 1.0).float()  # normalised grid coordinates
+                ts = torch.from_numpy(tnear[rays]).float()[:, None] + step * torch.arange(n, dtype=torch.float32)[None]
+                scale = 2.0 / placement.scale
+                pts = origin[None, None] + (ts * scale)[..., None] * d[:, None]  # (N, S, 3)
+                val = F.grid_sample(vol, pts.flip(-1)[None, :, :, None], align_corners=False, padding_mode="zeros")[0, 0, :, :, 0]  # (N, S)
+                inside = val >= level
+                hit = inside.any(1)
+                first = inside.float().argmax(1)
+                k = first.clamp_min(1)
+                rows = torch.arange(len(rays))
+                a, b = val[rows, k - 1], val[rows, k]
+                frac = torch.where(first > 0, ((level - a) / (b - a).clamp_min(1e-6)).clamp(0, 1), torch.zeros_like(a))
+                th = ts[rows, k - 1] + frac * step
+                p_hit = origin[None] + (th * scale)[:, None] * d
+                g = F.grid_sample(grad, p_hit.flip(-1)[None, :, None, None], align_corners=False, padding_mode="border")[0, :, :, 0, 0].T
+                normal = -g.double().numpy()
+                normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+                hit = hit.numpy()
+                normal *= -np.sign(np.sum(normal * dirs[rays], 1, keepdims=True) + 1e-12)  # face the camera
+                light = -(0.85 * R[2] + 0.35 * R[1] + 0.35 * R[0])
+                light /= np.linalg.norm(light)
+                shade = 0.28 + 0.72 * np.clip(normal @ light, 0.0, 1.0)
+                img[rays[hit]] = shade[hit, None] * np.asarray((0.62, 0.64, 0.68))
+        images.append((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(size, size, 3))
+    return images
+
+
+def _occupied_radius(v: np.ndarray, placement: GridPlacement, level: float, center: np.ndarray) -> float | None:
+    """The distance from ``center`` of the farthest voxel at ``level`` or above, plus half a voxel; None if none is."""
+    idx = np.argwhere(v >= level)
+    if not len(idx):
+        return None
+    vs = placement.scale / v.shape[0]
+    pts = np.asarray(placement.translate) + (idx + 0.5) * vs
+    return float(np.linalg.norm(pts - center, axis=1).max() + vs / 2.0)
 
 
 def _to_rgb(img) -> np.ndarray:
@@ -299,6 +376,13 @@ def _font(size: int):
     from PIL import ImageFont
 
     try:
+        import importlib.util
+
+        # matplotlib ships DejaVu Sans; found by path (importing its font manager costs ~0.5 s).
+        spec = importlib.util.find_spec("matplotlib")
+        path = Path(next(iter(spec.submodule_search_locations))) / "mpl-data" / "fonts" / "ttf" / "DejaVuSans.ttf"
+        if path.is_file():
+            return ImageFont.truetype(str(path), size)
         from matplotlib import font_manager
 
         return ImageFont.truetype(font_manager.findfont("DejaVu Sans", fallback_to_default=True), size)
@@ -371,18 +455,18 @@ def save_preview(
         y = put_row(heading, shown, [str(k + 1) for k in range(len(shown))], y)
     v = _volume_numpy(prob)
     _check_placement(v, placement)
-    meshes = {f"reconstruction (surface at p = {level:g})": volume_to_mesh(v, placement, level)}
+    grids = {f"reconstruction (surface at p = {level:g})": (v, placement, level)}
     if gt is not None:
         g = _volume_numpy(gt, "gt")
-        meshes["ground truth"] = volume_to_mesh(g, placement.with_resolution(g.shape[0]), 0.5)
+        grids["ground truth"] = (g, placement.with_resolution(g.shape[0]), 0.5)
     # One centre and radius for both rows, so that they are drawn at the same scale.
     center = np.asarray(placement.translate, dtype=np.float64) + placement.scale / 2.0
-    extents = [np.linalg.norm(np.asarray(m.vertices) - center, axis=1).max() for m in meshes.values() if len(m.vertices)]
+    extents = [e for e in (_occupied_radius(*item, center) for item in grids.values()) if e is not None]
     radius = max(extents) if extents else placement.scale / 2.0
     tags = [f"az {az:g}° el {el:g}°" for az, el in views]
-    for name, mesh in meshes.items():
-        heading = name + (": empty, no voxel above the threshold" if not len(mesh.faces) else "")
-        y = put_row(heading, render_mesh_views(mesh, views, tile, center, radius), tags, y)
+    for name, (grid, place, lev) in grids.items():
+        heading = name + (": empty, no voxel above the threshold" if not (grid >= lev).any() else "")
+        y = put_row(heading, render_volume_views(grid, place, views, tile, lev, radius, center), tags, y)
     with atomic_path(path) as tmp:
         canvas.save(tmp, format="PNG")
     return path

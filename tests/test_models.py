@@ -1,5 +1,7 @@
 """The Pix2Vox++ networks (p2v.models) against the paper's architecture and numbers."""
 
+from pathlib import Path
+
 import pytest
 import torch
 import torchvision
@@ -363,14 +365,18 @@ def test_own_resnet_is_torchvisions(name):
 
 
 def test_commands_start_without_torchvision():
-    """The project's own ResNet: building both bundled networks imports no torchvision (nor torch._dynamo)."""
+    """A reconstruction (both bundled networks, the self-assessment's pose search, meshes, preview)
+    imports no torchvision, torch._dynamo or open3d: seconds of every command's start."""
     import subprocess
     import sys
 
     code = (
-        "import sys; from p2v.checkpoint import load_checkpoint, bundled_weights; "
-        "[load_checkpoint(bundled_weights(r)) for r in ('uncalibrated', 'calibrated')]; "
-        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'torchvision' or m.startswith('torch._dynamo')))"
+        "import sys, tempfile, glob; import p2v; from p2v.checkpoint import load_checkpoint, bundled_weights; "
+        "load_checkpoint(bundled_weights('calibrated')); "
+        "views = sorted(glob.glob('p2v/examples/sample/ShapeNetRendering/02958343/*/rendering/*.png'))[:1]; "
+        "rec = p2v.reconstruct(views); rec.save(tempfile.mkdtemp()); "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torchvision', 'open3d') or m.startswith('torch._dynamo')))"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
-    assert out.stdout.strip() == "[]", out.stdout[-500:]
+    repo = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True, cwd=repo)
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout[-500:]
