@@ -43,16 +43,21 @@ def _cfg(root: Path, out: Path, **kw):
 
 
 def test_pipeline_learns_tiny_set(tiny_root, tmp_path):
-    """A few hundred steps (350) drive the training IoU above 0.8: the networks and the loop learn.
+    """200 steps drive the training IoU above 0.8: the networks and the loop learn.
 
-    (200 steps gave 0.744; about 90 s on two idle cores.)
+    Two cabinets, batch 2, lr 3e-3 (a loop of the same steps outside the trainer: IoU 0.80
+    after 125 steps, 0.96 after 150, 1.00 after 200; about 60 s of one core). Five cabinets at
+    lr 1e-3 needed 350 steps of batch 5, 4x the compute, for the same check.
     """
     from p2v.checkpoint import load_checkpoint
     from p2v.routes import get_route
     from p2v.train import Stage, make_dataset, make_loader, train, validate
 
-    # One category, no augmentation: memorising five cabinets from random single views.
-    cfg = _cfg(tiny_root, tmp_path / "run", stages=[Stage("single-view", 350, 1, False, False, 1e-3, 280)], batch_size=5, categories=["02933112"], augment=False, val_every=1000, checkpoint_every=1000)
+    # One category, no augmentation: memorising two cabinets from random single views.
+    cfg = _cfg(
+        tiny_root, tmp_path / "run", stages=[Stage("single-view", 200, 1, False, False, 3e-3, None)], batch_size=2, categories=["02933112"],
+        max_objects_per_category=2, augment=False, val_every=1000, checkpoint_every=1000,
+    )
     summary = train(cfg, progress=False)
     model, meta = load_checkpoint(tmp_path / "run" / "last")
     ds = make_dataset(cfg, "train", 1, train=False)
