@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from p2v.cli import main
@@ -147,10 +148,19 @@ def test_compare_visual_hull_rows_and_per_row_timings(checkpoints, tmp_path, mon
         return pose_prior.PoseChoice("shape", list(range(len(masks))), cams[: len(masks)], ["true cameras (test)"])
 
     monkeypatch.setattr(pose_prior, "poses_for_sample", true_poses)
+    # An untrained calibrated model may predict "all occupied" like the untrained uncalibrated one
+    # (the same IoU); one whose hull skip follows the hull shows that the calibrated model ran.
+    from p2v.checkpoint import load_checkpoint, save_checkpoint
+
+    lsm, meta = load_checkpoint(checkpoints["calibrated"])
+    with torch.no_grad():
+        lsm.grid_skip.weight.zero_()
+        lsm.grid_skip.weight[0, 1] = 1.0  # the hull channel (in [-1, 1]), times 10 into the logits
+    save_checkpoint(tmp_path / "lsm_hull", lsm, {k: v for k, v in meta.items() if k in ("route", "model_config")})
     out = tmp_path / "cmp"
     routes = ["uncalibrated", "calibrated-shape", "visual-hull-gt", "visual-hull-shape"]
     rc = main(["compare", "--data", str(EXAMPLE), "--views", "1", "4", "--routes", *routes, "--categories", "02958343", "--no-fscore",
-               "--model", str(checkpoints["uncalibrated"]), "--lsm-model", str(checkpoints["calibrated"]), "--out", str(out)])
+               "--model", str(checkpoints["uncalibrated"]), "--lsm-model", str(tmp_path / "lsm_hull"), "--out", str(out)])
     assert rc == 0 and calls == [4]  # one pose estimate for the two shape rows (none at one view)
     res = json.loads((out / "compare.json").read_text())["routes"]
     masks = pose_prior.dataset_view_masks(EXAMPLE, "02958343", s["model_id"], s["view_ids"].tolist(), pre_crop(Preprocess(train=False)))
