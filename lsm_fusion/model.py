@@ -238,12 +238,16 @@ class LSMFusionNet(nn.Module):
         grid_scale: Tensor,
         masks: Tensor | None = None,
         prior: Tensor | None = None,
+        gate_prior: bool = True,
     ) -> LSMOutput:
         """Reconstruct ``B`` objects from ``V`` calibrated views each.
 
         Arguments as :meth:`fused_grid`, and ``prior``: ``(B, R, R, R)`` occupancy
         probabilities of the uncalibrated route in the grid's frame (``prior_input``; ``None``:
-        absent). Returns :class:`LSMOutput` at ``R = config.resolution``.
+        absent). ``gate_prior=False`` uses the prior whatever ``config.prior_gate`` says: for
+        cameras found by aligning that very prior to the silhouettes (shape-prior poses), where
+        its disagreement with the hull measures the poses' error, not the prior's. Returns
+        :class:`LSMOutput` at ``R = config.resolution``.
         """
         cfg = self.config
         fused, weights, samples = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
@@ -266,7 +270,7 @@ class LSMFusionNet(nn.Module):
                 used = torch.ones(fused.shape[0], dtype=torch.bool, device=fused.device)
                 if hull is not None:
                     containment = prior_containment(prior, hull)
-                    if cfg.prior_gate > 0:
+                    if cfg.prior_gate > 0 and gate_prior:
                         used = containment >= cfg.prior_gate
                         channel = torch.where(used.view(-1, 1, 1, 1), channel, torch.zeros_like(channel))
                 extras.append(channel.unsqueeze(1))

@@ -600,14 +600,14 @@ class _Run:
         m = self.models.get("uncalibrated")
         return reconstruct_uncalibrated(m.inference(self.device, self.bf16), images, chunk=self.chunk, device=self.device, bf16=self.bf16)
 
-    def _calibrated(self, images: torch.Tensor, cams, masks: torch.Tensor, prior: np.ndarray | None = None) -> Reconstruction:
+    def _calibrated(self, images: torch.Tensor, cams, masks: torch.Tensor, prior: np.ndarray | None = None, gate_prior: bool = True) -> Reconstruction:
         from p2v.reconstruct import reconstruct_calibrated
 
         m = self.models.get("calibrated")
         self.report["model"] = m.name
         if not getattr(m.config, "prior_input", False):
             prior = None
-        return reconstruct_calibrated(m.inference(self.device, self.bf16), images, cams, device=self.device, bf16=self.bf16, masks=masks, prior=prior)
+        return reconstruct_calibrated(m.inference(self.device, self.bf16), images, cams, device=self.device, bf16=self.bf16, masks=masks, prior=prior, gate_prior=gate_prior)
 
     def uncalibrated(self):
         images, _, _, shown, masks = self.views.prepare()
@@ -643,7 +643,8 @@ class _Run:
         sel = torch.tensor(keep)
         # The uncalibrated result is a prior only where the cameras are in its canonical frame (not COLMAP alone, not coherence).
         prior = uncal.probabilities if getattr(choice, "frame", "object") == "object" else None
-        rec = self._calibrated(images[sel], choice.cameras, masks[sel], prior=prior)
+        # Shape-prior poses are that prior aligned to the masks: no gate (LSMFusionNet.forward).
+        rec = self._calibrated(images[sel], choice.cameras, masks[sel], prior=prior, gate_prior=choice.branch != "shape")
         names = self.views.names
         self.report.update(route="calibrated", poses=choice.branch, pose_reason=reason, views_used=[names[i] for i in keep], dropped=[n for i, n in enumerate(names) if i not in keep])
         sub = {"views": [info["views"][i] for i in keep]}

@@ -473,6 +473,7 @@ class Calibrated:
         if getattr(cfg, "prior_input", False) and poses.grid is None:  # the prior lives in the object's grid frame
             u = obj.uncalibrated(n)
             extra["prior"], seconds = u.prob[None], u.seconds
+            extra["gate_prior"] = poses.branch != "shape"  # shape-prior poses are that prior aligned: no gate
         t0 = time.perf_counter()
         with inference_autocast(model):
             out = model(

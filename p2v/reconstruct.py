@@ -177,12 +177,14 @@ def reconstruct_calibrated(
     fast: bool = True,
     masks: torch.Tensor | None = None,
     prior: np.ndarray | torch.Tensor | None = None,
+    gate_prior: bool = True,
 ) -> Reconstruction:
     """``images`` (V, 3, H, W) with ``cameras`` (batch V, matching the images) in the grid frame.
 
     ``masks`` (V, 1, H, W) in [0, 1]: the views' silhouettes, for a model that takes them
     (``config.needs_masks``). ``prior`` (R, R, R): the uncalibrated reconstruction in the grid
     frame, for a model with ``config.prior_input`` (left out: the model runs without it).
+    ``gate_prior=False``: the prior is not gated (``LSMFusionNet.forward``; shape-prior poses).
     """
     from p2v.models.inference import inference_autocast, inference_model
 
@@ -196,6 +198,7 @@ def reconstruct_calibrated(
         extra["masks"] = torch.as_tensor(masks, dtype=torch.float32)[None].to(device)
     if getattr(net.config, "prior_input", False) and prior is not None:
         extra["prior"] = torch.as_tensor(np.asarray(prior), dtype=torch.float32)[None].to(device)
+        extra["gate_prior"] = gate_prior
     with inference_autocast(net, device):
         out = net(
             images[None].to(device),
@@ -210,7 +213,9 @@ def reconstruct_calibrated(
     prob = out.volume[0].float().cpu().numpy()
     info: dict = {"views": int(images.shape[0])}
     if getattr(net.config, "prior_input", False):
-        info["prior"] = prior_note(out, getattr(net.config, "prior_gate", 0.0), given=prior is not None)
+        info["prior"] = prior_note(out, getattr(net.config, "prior_gate", 0.0) if gate_prior else 0.0, given=prior is not None)
+        if prior is not None and not gate_prior and getattr(net.config, "prior_gate", 0.0):
+            info["prior"]["gate_off"] = "the cameras were found by aligning this prior to the silhouettes: its disagreement with the hull is the poses' error"
     return Reconstruction(prob, placement, "calibrated", info)
 
 

@@ -272,9 +272,12 @@ def test_prior_gate_drops_a_prior_that_contradicts_the_silhouettes():
         plain = model(*args, masks=b["masks"], prior=prior)
         none = model(*args, masks=b["masks"])
         out = gated(*args, masks=b["masks"], prior=prior)
+        ungated = gated(*args, masks=b["masks"], prior=prior, gate_prior=False)  # shape-prior poses: no gate
     assert float(plain.prior_containment[0]) > 0.99 and float(plain.prior_containment[1]) < 0.8
     assert plain.prior_used.tolist() == [True, True] and out.prior_used.tolist() == [True, False]
     assert none.prior_used.tolist() == [False, False] and none.prior_containment is None
     torch.testing.assert_close(out.logits[0], plain.logits[0])
     torch.testing.assert_close(out.logits[1], none.logits[1])
+    torch.testing.assert_close(ungated.logits, plain.logits)
+    assert ungated.prior_used.tolist() == [True, True]
     assert float((plain.logits[1] - none.logits[1]).abs().max()) > 1e-3
