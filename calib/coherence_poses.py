@@ -595,14 +595,22 @@ def _search(state: _State, order: Sequence[int], options: CoherencePoseOptions) 
                 continue
             # view 0 is the gauge: only its elevation is scanned
             cand = _candidates(state.params[0], state.params[0, :1], el) if k == 0 else _candidates(state.params[k], az, el)
-            sc = state.scan(k, cand, range(v))
-            best = int(sc.argmax())
-            if float(sc[best]) > score + 1e-4:
-                state.set(k, cand[best])
-                score, changed = float(sc[best]), True
+            score, moved = _take_best(state, k, cand, score, 1e-4)
+            changed |= moved
         if not changed:
             break
     return score
+
+
+def _take_best(state: _State, k: int, cand: Tensor, score: float, eps: float) -> tuple[float, bool]:
+    """Scan view ``k`` over ``cand`` (the others fixed) and move it to the best candidate if that
+    beats ``score`` by more than ``eps``. Returns ``(score, moved)``."""
+    sc = state.scan(k, cand, range(state.params.shape[0]))
+    best = int(sc.argmax())
+    if float(sc[best]) > score + eps:
+        state.set(k, cand[best])
+        return float(sc[best]), True
+    return score, False
 
 
 def _local_search(state: _State, options: CoherencePoseOptions, free: Tensor) -> float:
@@ -632,11 +640,8 @@ def _local_search(state: _State, options: CoherencePoseOptions, free: Tensor) ->
                 cand[:, 1] = cand[:, 1].clamp(lo, hi)
                 cand[:, 3] = (cand[:, 3] - state.params[0, 3]).clamp(dlo, dhi) + state.params[0, 3]
                 cand[:, 4:] = cand[:, 4:].clamp(-0.15, 0.15)
-                sc = state.scan(k, cand, range(v))
-                best = int(sc.argmax())
-                if float(sc[best]) > score + 1e-5:
-                    state.set(k, cand[best])
-                    score, changed = float(sc[best]), True
+                score, moved = _take_best(state, k, cand, score, 1e-5)
+                changed |= moved
             if not changed:
                 break
     return score

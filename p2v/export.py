@@ -188,13 +188,38 @@ def _view_camera(center: np.ndarray, radius: float, azimuth: float, elevation: f
     return K, R, t, eye
 
 
+GREY = (0.62, 0.64, 0.68)
+
+
+def _pixel_grid(size: int) -> np.ndarray:
+    """``(size², 3)`` homogeneous pixel centres at ``i + 0.5`` (docs/conventions.md), row-major."""
+    j, i = np.mgrid[0:size, 0:size].astype(np.float64) + 0.5
+    return np.stack([i, j, np.ones_like(i)], -1).reshape(-1, 3)
+
+
+def _view_rays(center: np.ndarray, radius: float, azimuth: float, elevation: float, size: int, pix: np.ndarray):
+    """``(R, eye, dirs)``: the orbit camera's rotation, centre and unit world rays ``(size², 3)`` through ``pix``."""
+    K, R, _, eye = _view_camera(center, radius, azimuth, elevation, size)
+    dirs = pix @ np.linalg.inv(K).T @ R  # camera rays in world coordinates (Rᵀ d)
+    return R, eye, dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+
+
+def _shade(normals: np.ndarray, dirs: np.ndarray, R: np.ndarray, color=GREY) -> np.ndarray:
+    """``(N, 3)`` RGB in [0, 1]: Lambert from a light above-left of the camera plus ambient, normals turned to face it."""
+    n = normals * -np.sign(np.sum(normals * dirs, 1, keepdims=True) + 1e-12)  # face the camera (inside walls too)
+    # Light from above-left of the camera: the shape reads better than with a pure headlight.
+    light = -(0.85 * R[2] + 0.35 * R[1] + 0.35 * R[0])
+    light /= np.linalg.norm(light)
+    return (0.28 + 0.72 * np.clip(n @ light, 0.0, 1.0))[:, None] * np.asarray(color)
+
+
 def render_mesh_views(
     mesh,
     views: Sequence[tuple[float, float]] = DEFAULT_VIEWS,
     size: int = 256,
     center=None,
     radius: float | None = None,
-    color: tuple[float, float, float] = (0.62, 0.64, 0.68),
+    color: tuple[float, float, float] = GREY,
 ) -> list[np.ndarray]:
     """Shaded pictures ``(size, size, 3) uint8`` of a mesh, grey on white, one per ``(az, el)``.
 
@@ -218,29 +243,16 @@ def render_mesh_views(
     if len(faces):
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    # Pixel centres at i + 0.5 (docs/conventions.md).
-    j, i = np.mgrid[0:size, 0:size].astype(np.float64) + 0.5
-    pix = np.stack([i, j, np.ones_like(i)], -1).reshape(-1, 3)
+    pix = _pixel_grid(size)
     images = []
     for az, el in views:
         img = np.ones((size * size, 3))
         if scene is not None:
-            K, R, t, eye = _view_camera(center, radius, az, el, size)
-            dirs = pix @ np.linalg.inv(K).T @ R  # camera rays in world coordinates (Rᵀ d)
-            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            R, eye, dirs = _view_rays(center, radius, az, el, size, pix)
             rays = np.concatenate([np.broadcast_to(eye, dirs.shape), dirs], 1).astype(np.float32)
             hit = scene.cast_rays(o3d.core.Tensor(rays))
-            t_hit = hit["t_hit"].numpy()
-            mask = np.isfinite(t_hit)
-            n = hit["primitive_normals"].numpy().astype(np.float64)[mask]
-            d = dirs[mask]
-            n *= -np.sign(np.sum(n * d, 1, keepdims=True) + 1e-12)  # face the camera (inside walls too)
-            # Light from above-left of the camera: the shape reads better than with a pure headlight.
-            light = -(0.85 * R[2] + 0.35 * R[1] + 0.35 * R[0])
-            light /= np.linalg.norm(light)
-            lambert = np.clip(n @ light, 0.0, 1.0)
-            shade = 0.28 + 0.72 * lambert
-            img[mask] = shade[:, None] * np.asarray(color)
+            mask = np.isfinite(hit["t_hit"].numpy())
+            img[mask] = _shade(hit["primitive_normals"].numpy().astype(np.float64)[mask], dirs[mask], R, color)
         images.append((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(size, size, 3))
     return images
 
@@ -283,8 +295,7 @@ def render_volume_views(
         (padded[:, :, 1:-1, 2:, 1:-1] - padded[:, :, 1:-1, :-2, 1:-1]),
         (padded[:, :, 1:-1, 1:-1, 2:] - padded[:, :, 1:-1, 1:-1, :-2]),
     ], dim=1)
-    j, i = np.mgrid[0:size, 0:size].astype(np.float64) + 0.5  # pixel centres at i + 0.5 (docs/conventions.md)
-    pix = np.stack([i, j, np.ones_like(i)], -1).reshape(-1, 3)
+    pix = _pixel_grid(size)
     vs = placement.scale / r
     step = vs / 2.0
     occupied = np.argwhere(v >= level)
@@ -295,9 +306,7 @@ def render_volume_views(
             # Rays through the box of the occupied voxels, one voxel wider (the surface lies inside it).
             blo = lo + (occupied.min(0) - 0.5) * vs
             bhi = lo + (occupied.max(0) + 1.5) * vs
-            K, R, t, eye = _view_camera(center, radius, az, el, size)
-            dirs = pix @ np.linalg.inv(K).T @ R
-            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            R, eye, dirs = _view_rays(center, radius, az, el, size, pix)
             with np.errstate(divide="ignore", invalid="ignore"):  # slab test
                 inv = 1.0 / dirs
                 t0, t1 = (blo - eye) * inv, (bhi - eye) * inv
@@ -325,11 +334,7 @@ def render_volume_views(
                 normal = -g.double().numpy()
                 normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
                 hit = hit.numpy()
-                normal *= -np.sign(np.sum(normal * dirs[rays], 1, keepdims=True) + 1e-12)  # face the camera
-                light = -(0.85 * R[2] + 0.35 * R[1] + 0.35 * R[0])
-                light /= np.linalg.norm(light)
-                shade = 0.28 + 0.72 * np.clip(normal @ light, 0.0, 1.0)
-                img[rays[hit]] = shade[hit, None] * np.asarray((0.62, 0.64, 0.68))
+                img[rays[hit]] = _shade(normal[hit], dirs[rays][hit], R)
         images.append((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(size, size, 3))
     return images
 

@@ -213,20 +213,23 @@ def reconstruct_calibrated(
     prob = out.volume[0].float().cpu().numpy()
     info: dict = {"views": int(images.shape[0])}
     if getattr(net.config, "prior_input", False):
-        info["prior"] = prior_note(out, getattr(net.config, "prior_gate", 0.0) if gate_prior else 0.0, given=prior is not None)
-        if prior is not None and not gate_prior and getattr(net.config, "prior_gate", 0.0):
-            info["prior"]["gate_off"] = "the cameras were found by aligning this prior to the silhouettes: its disagreement with the hull is the poses' error"
+        info["prior"] = prior_note(out, getattr(net.config, "prior_gate", 0.0), given=prior is not None, gated=gate_prior)
     return Reconstruction(prob, placement, "calibrated", info)
 
 
-def prior_note(out, gate: float, given: bool) -> dict:
-    """What report.json says of the uncalibrated prior of a calibrated model: given, used, why not."""
+def prior_note(out, gate: float, given: bool, gated: bool = True) -> dict:
+    """What report.json says of the uncalibrated prior of a calibrated model: given, used, why not.
+
+    ``gate``: the model's ``prior_gate``; ``gated=False``: the forward pass was told not to gate.
+    """
     used = bool(out.prior_used[0]) if getattr(out, "prior_used", None) is not None else given
     note: dict = {"given": given, "used": used}
     c = getattr(out, "prior_containment", None)
     if c is not None:
         note["containment"] = round(float(c[0]), 4)
-        note["gate"] = gate
+        note["gate"] = gate if gated else 0.0
+        if gate and not gated:
+            note["gate_off"] = "the cameras were found by aligning this prior to the silhouettes: its disagreement with the hull is the poses' error"
     if not given:
         note["reason"] = "no prior in these cameras' frame (only the data set's cameras and shape-prior poses share Pix2Vox++'s frame)"
     elif not used:

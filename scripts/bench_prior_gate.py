@@ -111,8 +111,8 @@ def plot(results: dict[str, Any], views: list[int], path: Path) -> None:
     for ax, name in zip(axes[0], sets):
         recs = results["sets"][name]["records"]
         for i, v in enumerate(views):
-            x = [r["views"][str(v)]["containment"] if str(v) in r["views"] else r["views"][v]["containment"] for r in recs]
-            y = [(r["views"].get(str(v)) or r["views"][v])["with"] - (r["views"].get(str(v)) or r["views"][v])["without"] for r in recs]
+            x = [r["views"][v]["containment"] for r in recs]
+            y = [r["views"][v]["with"] - r["views"][v]["without"] for r in recs]
             ax.scatter(x, y, s=8, color=cmap(i / max(len(views) - 1, 1)), label=f"{v} view{'s' if v > 1 else ''}", alpha=0.7)
         ax.axvline(results["threshold"], color="k", lw=1, ls="--")
         ax.axhline(0, color="grey", lw=0.5)
