@@ -591,15 +591,19 @@ def _search(state: _State, order: Sequence[int], options: CoherencePoseOptions) 
     for _ in range(options.passes):
         changed = False
         for k in range(v):
-            if k == 0 and len(el) == 1:
-                continue
-            # view 0 is the gauge: only its elevation is scanned
-            cand = _candidates(state.params[0], state.params[0, :1], el) if k == 0 else _candidates(state.params[k], az, el)
-            score, moved = _take_best(state, k, cand, score, 1e-4)
+            # view 0 too: turning it is turning all the others together (a move no single other
+            # view can make); the gauge is fixed again below
+            score, moved = _take_best(state, k, _candidates(state.params[k], az, el), score, 1e-4)
             changed |= moved
         if not changed:
             break
+    _regauge(state.params)
     return score
+
+
+def _regauge(params: Tensor) -> None:
+    """Put view 0 back at azimuth 0 (in place): coherence does not change under a common turn about the vertical axis."""
+    params[:, 0] = torch.remainder(params[:, 0] - params[0, 0] + math.pi, 2 * math.pi) - math.pi
 
 
 def _take_best(state: _State, k: int, cand: Tensor, score: float, eps: float) -> tuple[float, bool]:
@@ -902,18 +906,21 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
             picked.append((m, f"mirror of {origin}"))
     params = torch.stack([p for p, _ in picked])
     free = torch.ones(v, 6)
-    free[0, 0] = free[0, 3] = 0.0  # the gauge: view 0's azimuth and distance
+    free[0, 3] = 0.0  # the scale's gauge: view 0's distance (its azimuth turns all the others; re-fixed after)
     if options.refine_dof == "look_at":
         free[:, 2] = 0.0
         free[:, 4:] = 0.0
     refine_views = _prepare(masks, K, options, options.refine_ray_size)
     if options.refine == "adam" and options.refine_steps > 0:
         refined = list(_refine(params, refine_views, radius, options, free, pairs))
+        for p in refined:
+            _regauge(p)
     elif options.refine == "local":
         refined = []
         for p in params:
             st = _State(refine_views, p, radius, options.refine_depth_samples, pairs, options)
             _local_search(st, options, free)
+            _regauge(st.params)
             refined.append(st.params.clone())
     else:
         refined = list(params)

@@ -234,3 +234,30 @@ def test_alternation_with_a_reconstruction_pulls_a_wrong_view_back(l_shape):
     err = relative_rotation_deg(out.cameras.R, cams.R)
     assert calls == [6] and out.report["alternation"]["kept"]
     assert float(err[2]) < 6.0 and float(err.max()) < 8.0, err  # measured: 8° → 2.3°, the others within 5.2°
+
+
+def test_the_coordinate_scans_turn_view_0_too(l_shape):
+    """The others right among themselves but all a third of a turn off view 0 (a state no
+    single other view can leave): the scans turn view 0 and fix the gauge again."""
+    from calib import coherence_poses as cp
+
+    masks, cams = l_shape
+    options = r2n2_coherence_options(passes=1)
+    m, K = cp._check_inputs(masks, cams.K, options)
+    views = cp._prepare(m, K, options)
+    start, radius = cp._initial_params(m, K, options)
+    az = torch.deg2rad(torch.tensor([10.0, 55.0, 130.0, 190.0, 250.0, 320.0]) - 10.0)
+    sign = min((1.0, -1.0), key=lambda s: float(relative_rotation_deg(cp.pose_from_params(_with_azimuths(start, s * az))[0], cams.R).max()))
+    assert float(relative_rotation_deg(cp.pose_from_params(_with_azimuths(start, sign * az))[0], cams.R).max()) < 5.0
+    off = sign * az + torch.tensor([0.0] + [2 * np.pi / 3] * 5)
+    assert float(relative_rotation_deg(cp.pose_from_params(_with_azimuths(start, off))[0], cams.R).median()) > 60.0
+    state = cp._State(views, _with_azimuths(start, off), radius, options.depth_samples, (), options)
+    cp._search(state, [], options)
+    assert float(state.params[0, 0]) == 0.0
+    assert float(relative_rotation_deg(cp.pose_from_params(state.params)[0], cams.R).max()) < 10.0
+
+
+def _with_azimuths(params: torch.Tensor, azimuths: torch.Tensor) -> torch.Tensor:
+    p = params.clone()
+    p[:, 0] = azimuths
+    return p
