@@ -101,6 +101,8 @@ class CoherencePoseOptions:
         refine: ``"local"``: coordinate pattern search on the ranking's measure
             (:func:`_local_search`, steps ``local_steps_deg``); ``"adam"``: Adam on the bilinear
             measure (``refine_steps``, ``refine_lr``; several times slower); ``"none"``.
+        local_depth_samples: depth samples of the pattern search (``refine="local"``; the
+            ranking after it uses ``refine_depth_samples``).
         refine_steps, refine_lr: Adam steps and learning rate (``refine="adam"``, and :func:`alternate`).
         refine_dof: ``"full"``: azimuth, elevation, roll, distance and an image-plane offset;
             ``"look_at"``: no roll, no offset (cameras looking at the object's centre).
@@ -132,6 +134,7 @@ class CoherencePoseOptions:
     refine_hypotheses: int = 1
     refine: str = "local"
     local_steps_deg: tuple[float, ...] = (4.0, 2.0, 1.0)
+    local_depth_samples: int = 32
     refine_steps: int = 25
     refine_lr: float = 0.01
     refine_dof: str = "full"
@@ -247,9 +250,9 @@ def _scaled_intrinsics(K: Tensor, w: int, h: int, size: int) -> tuple[Tensor, Te
 
 def _distance_transform(masks: Tensor) -> Tensor:
     """``(V, S, S)`` distance (pixels) of every pixel to the nearest foreground pixel (0 inside)."""
-    from scipy.ndimage import distance_transform_edt
+    import cv2
 
-    return torch.from_numpy(np.stack([distance_transform_edt(m.numpy() < 0.5) for m in masks]).astype(np.float32))
+    return torch.from_numpy(np.stack([cv2.distanceTransform((m.numpy() < 0.5).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) for m in masks]).astype(np.float32))
 
 
 @dataclass
@@ -319,38 +322,53 @@ def _prepare(masks: Tensor, K: Tensor, options: CoherencePoseOptions, ray_size: 
 
 
 def _lookup(views: _Views, j: int, points: Tensor, R: Tensor, t: Tensor, step: Tensor | None = None) -> Tensor:
-    """Capped miss ``(…, P)`` in [0, 1] of world ``points (…, P, 3)`` against view ``j``'s mask under ``R, t`` (nearest pixel).
+    """Capped miss ``(…, N, D)`` in [0, 1] of world points ``(…, 3, N, D)`` (coordinates first)
+    against view ``j``'s mask under ``R (…, 3, 3), t (…, 3)`` (nearest pixel).
 
-    ``step`` (broadcastable to ``points``): the world offset from each point to the next depth
-    sample of its ray. A ray's samples are discrete: the miss is reduced by half the sample
+    ``step`` (``(…, 3, N, 1)`` or ``(…, 3, N, D)``): the world offset from each point to the next
+    depth sample of its ray. A ray's samples are discrete: the miss is reduced by half the sample
     spacing projected into view ``j`` (and by half a pixel for the nearest-pixel look-up), so
     that a ray whose samples straddle a thin part of the hull is not charged for the gap.
     Without it thin hulls are penalised and wrong cameras that carve less win.
+
+    Coordinates first because it is several times faster than ``(…, P, 3)``: the 3×3 products
+    are row operations and every coordinate a contiguous row.
     """
-    cam = points @ R.transpose(-1, -2) + t.unsqueeze(-2)
-    z = cam[..., 2:]
-    zc = z.clamp_min(1e-6)
+    n, d = points.shape[-2:]
+    cam = torch.matmul(R, points.flatten(-2)).add_(t[..., :, None])
+    x, y, z = cam.unflatten(-1, (n, d)).unbind(-3)
+    inv = z.clamp_min(1e-6).reciprocal_()
     size = views.size
-    f = views.f[j]
+    f0, f1 = float(views.f[j, 0]), float(views.f[j, 1])
+    xn, yn = x * inv, y * inv
     # pixel + 1 in the padded table; points behind the camera are sent to the border
-    uv = torch.where(z > 1e-6, cam[..., :2] / zc * f + (views.c[j] + 1.0), -1.0).floor_().clamp_(0, size + 1)
-    d = views.dt[j][(uv[..., 1] * (size + 2) + uv[..., 0]).long()] - 0.5
+    u = (xn * f0).add_(float(views.c[j, 0]) + 1.0).floor_().clamp_(0, size + 1)
+    idx = (yn * f1).add_(float(views.c[j, 1]) + 1.0).floor_().clamp_(0, size + 1).mul_(size + 2).add_(u)
+    idx.masked_fill_(z <= 1e-6, 0.0)
+    miss = views.dt[j][idx.long()]
     if step is not None:
-        sc = step @ R.transpose(-1, -2)
-        duv = (sc[..., :2] * zc - cam[..., :2] * sc[..., 2:]) / (zc * zc) * f
-        d = d - 0.5 * duv.norm(dim=-1)
-    return (d / views.cap).clamp_(0.0, 1.0)
+        sx, sy, sz = torch.matmul(R, step.flatten(-2)).unflatten(-1, step.shape[-2:]).unbind(-3)
+        # the step's image motion: f · (s_xy − x_n · s_z) / z
+        miss = miss - torch.hypot((sx - xn * sz).mul_(f0), (sy - yn * sz).mul_(f1)).mul_(inv).mul_(0.5)
+    return miss.sub_(0.5).div_(views.cap).clamp_(0.0, 1.0)
+
+
+def _ray_points_t(dirs: Tensor, R: Tensor, t: Tensor, depths: Tensor) -> Tensor:
+    """World points ``(…, 3, N, D)`` (coordinates first, :func:`_lookup`) along camera rays
+    ``dirs (N, 3)`` of cameras ``R (…, 3, 3), t (…, 3)`` at camera depths ``depths (…, D)``."""
+    n, d = dirs.shape[0], depths.shape[-1]
+    cam = dirs.T[:, :, None] * depths[..., None, None, :] - t[..., :, None, None]  # (…, 3, N, D)
+    return torch.matmul(R.transpose(-1, -2), cam.flatten(-2)).unflatten(-1, (n, d))
+
+
+def _ray_steps_t(dirs: Tensor, R: Tensor, radius: float, n_depth: int) -> Tensor:
+    """``(…, 3, N, 1)``: the world offset between consecutive depth samples of each ray (:func:`_ray_points_t`)."""
+    return torch.matmul(R.transpose(-1, -2), dirs.T * (2.0 * radius / max(1, n_depth - 1)))[..., None]
 
 
 def _ray_steps(dirs: Tensor, R: Tensor, radius: float, n_depth: int) -> Tensor:
     """World offsets ``(…, N, 3)`` between consecutive depth samples of rays ``dirs (N, 3)`` of cameras ``R (…, 3, 3)``."""
     return (dirs * (2.0 * radius / max(1, n_depth - 1))) @ R
-
-
-def _ray_points(dirs: Tensor, R: Tensor, t: Tensor, depths: Tensor) -> Tensor:
-    """World points ``(…, N, D, 3)`` along camera rays ``dirs (N, 3)`` at camera depths ``depths (…, D)``."""
-    cam = dirs[:, None, :] * depths[..., None, :, None]  # (…, N, D, 3)
-    return (cam - t[..., None, None, :]) @ R[..., None, :, :]  # Rᵀ (x − t) for row vectors
 
 
 def _depths(center_z: Tensor, radius: float, n: int) -> Tensor:
@@ -492,12 +510,13 @@ class _State:
         self.miss = [[_lookup(views, j, self.points[i], self.R[j], self.t[j], self.steps[i]) for j in range(v)] for i in range(v)]
 
     def _points(self, i: int, R: Tensor, t: Tensor) -> Tensor:
+        """``(…, 3, N_i, D)``: view ``i``'s ray points (:func:`_ray_points_t`)."""
         n = int(self.views.count[i])
-        return _ray_points(self.views.dirs[i, :n], R, t, _depths(t[..., 2], self.radius, self.n_depth))
+        return _ray_points_t(self.views.dirs[i, :n], R, t, _depths(t[..., 2], self.radius, self.n_depth))
 
     def _steps(self, i: int, R: Tensor) -> Tensor:
-        """``(…, N_i, 1, 3)``: the depth step of view ``i``'s rays, broadcastable to its points."""
-        return _ray_steps(self.views.dirs[i, : int(self.views.count[i])], R, self.radius, self.n_depth).unsqueeze(-2)
+        """``(…, 3, N_i, 1)``: the depth step of view ``i``'s rays, broadcastable to its points."""
+        return _ray_steps_t(self.views.dirs[i, : int(self.views.count[i])], R, self.radius, self.n_depth)
 
     def _others_max(self, i: int, others: Sequence[int]) -> Tensor:
         out = torch.zeros_like(self.miss[i][i])
@@ -528,20 +547,20 @@ class _State:
         R, t = pose_from_params(cand)
         b = cand.shape[0]
         n = int(views.count[k])
-        pts = _ray_points(views.dirs[k, :n], R, t, _depths(t[:, 2], self.radius, self.n_depth)).reshape(b, -1, 3)
-        steps = self._steps(k, R).expand(b, n, self.n_depth, 3).reshape(b, -1, 3)
-        worst = torch.zeros(b, n * self.n_depth)
+        pts = self._points(k, R, t)  # (B, 3, N, D)
+        steps = self._steps(k, R)
+        worst = torch.zeros(b, n, self.n_depth)
         for j in others:
             worst = torch.maximum(worst, _lookup(views, j, pts, self.R[j], self.t[j], steps))
-        total = 1.0 - worst.view(b, n, self.n_depth).amin(-1).mean(-1)
+        total = 1.0 - worst.amin(-1).mean(-1)
         for i in others:
             base = self._others_max(i, [j for j in others if j != i])
             flat = (base < 1.0).flatten().nonzero()[:, 0]  # points already missing by the cap cannot become the ray's best
             full = torch.ones(b, base.numel())
             if len(flat):
-                p = self.points[i].reshape(-1, 3)[flat]
-                st = self.steps[i].expand(*base.shape, 3).reshape(-1, 3)[flat]
-                full[:, flat] = torch.maximum(base.flatten()[flat], _lookup(views, k, p.expand(b, -1, -1), R, t, st))
+                p = self.points[i].flatten(-2)[:, flat, None]  # (3, P, 1)
+                st = self.steps[i].expand(3, *base.shape).flatten(-2)[:, flat, None]
+                full[:, flat] = torch.maximum(base.flatten()[flat], _lookup(views, k, p, R, t, st)[..., 0])
             total = total + 1.0 - full.view(b, *base.shape).amin(-1).mean(-1)
         total = total / (len(others) + 1)
         if self.pairs and self.fw > 0:
@@ -779,11 +798,11 @@ def _hull_points(views: _Views, R: Tensor, t: Tensor, radius: float, n_depth: in
     pts = []
     for i in range(v):
         n = int(views.count[i])
-        p = _ray_points(views.dirs[i, :n], R[i], t[i], _depths(depth_center[i], radius, n_depth)).reshape(-1, 3)
-        ok = torch.ones(len(p), dtype=torch.bool)
+        p = _ray_points_t(views.dirs[i, :n], R[i], t[i], _depths(depth_center[i], radius, n_depth))  # (3, N, D)
+        ok = torch.ones(p.shape[1:], dtype=torch.bool)
         for j in range(v):
             ok &= _lookup(views, j, p, R[j], t[j]) * views.cap <= 1.0
-        pts.append(p[ok])
+        pts.append(p.permute(1, 2, 0)[ok])
     return torch.cat(pts)
 
 
@@ -918,7 +937,7 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
     elif options.refine == "local":
         refined = []
         for p in params:
-            st = _State(refine_views, p, radius, options.refine_depth_samples, pairs, options)
+            st = _State(refine_views, p, radius, options.local_depth_samples, pairs, options)
             _local_search(st, options, free)
             _regauge(st.params)
             refined.append(st.params.clone())
@@ -1027,13 +1046,13 @@ def silhouette_coherence(masks: Tensor, cameras: Cameras, options: CoherencePose
         for i in range(v):
             n = int(views.count[i])
             nd = options.refine_depth_samples
-            pts = _ray_points(views.dirs[i, :n], cams.R[i], cams.t[i], _depths(zc[i], radius, nd)).reshape(-1, 3)
-            step = _ray_steps(views.dirs[i, :n], cams.R[i], radius, nd)[:, None].expand(n, nd, 3).reshape(-1, 3)
-            worst = torch.zeros(len(pts))
+            pts = _ray_points_t(views.dirs[i, :n], cams.R[i], cams.t[i], _depths(zc[i], radius, nd))
+            step = _ray_steps_t(views.dirs[i, :n], cams.R[i], radius, nd)
+            worst = torch.zeros(n, nd)
             for j in range(v):
                 if j != i:
                     worst = torch.maximum(worst, _lookup(views, j, pts, cams.R[j], cams.t[j], step))
-            out.append(1.0 - worst.view(n, -1).amin(-1).mean())
+            out.append(1.0 - worst.amin(-1).mean())
         return torch.stack(out)
 
 
