@@ -160,6 +160,29 @@ def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(sin, cos))
 
 
+def first_view_gauge(est: Cameras, ref: Cameras, look_at=None) -> tuple[float, np.ndarray, np.ndarray]:
+    """``(s, M, L)`` with ``X_ref = s · M · (X_est − L)``: the similarity fixed by the first view's
+    reference camera alone (an evaluation's gauge for poses measured relative to the first view).
+
+    ``M = R0_refᵀ R0_est``; ``look_at`` (default the origin) is the point the estimate's cameras
+    look at, in its frame, sent to the reference frame's origin, which the reference cameras
+    look at (R2N2's do), so camera 0 lands on camera 0; the scale is camera 0's distance to
+    that point. No search against the reference shape or the other cameras.
+    """
+    L = np.zeros(3) if look_at is None else _np(look_at).reshape(3)
+    M = _np(ref.R[0]).T @ _np(est.R[0])
+    s = float(np.linalg.norm(_np(ref.centers[0])) / max(np.linalg.norm(_np(est.centers[0]) - L), 1e-9))
+    return s, M, L
+
+
+def gauge_ref_to_est(s: float, M: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """The 4×4 similarity taking reference-frame points into the estimate's frame (the inverse of :func:`first_view_gauge`'s)."""
+    T = np.eye(4)
+    T[:3, :3] = M.T / s
+    T[:3, 3] = L
+    return T
+
+
 def align_cameras(est: Cameras, ref: Cameras, with_scale: bool = True) -> tuple[Cameras, Sim3, dict]:
     """Align estimated cameras to reference ones (same order) and measure the residual error.
 

@@ -210,6 +210,12 @@ class CoherencePoseResult:
         """Mean coherence over the views."""
         return float(self.coherence.mean())
 
+    @property
+    def look_at(self) -> Tensor:
+        """``(3,)``: the point the cameras look at (the search frame's origin), in the normalised frame."""
+        frame = self.report.get("frame", {})
+        return -float(frame.get("scale", 1.0)) * torch.tensor(frame.get("hull_center_in_search_frame", [0.0, 0.0, 0.0]), dtype=torch.float64)
+
 
 # --------------------------------------------------------------------------- geometry
 

@@ -24,7 +24,8 @@ Pose sources:
   masks against each other, SIFT pairs of the input images; R2N2's camera band as the prior),
   no category prior, in a reference-free frame; its volume is resampled into the data set's
   frame through the similarity fixed by the **first view's ground-truth camera only**
-  (rotation ``R0_gtᵀ R0_est``, scale from camera 0's distance to the object's centre; no search
+  (:func:`calib.align.first_view_gauge`: rotation ``R0_gtᵀ R0_est``, the point the estimate's
+  cameras look at onto the data set's origin, scale from camera 0's distance to it; no search
   against the ground-truth shape or the other cameras). Its rotation errors are relative to
   the first view.
 * ``auto``: what ``--poses auto`` does: COLMAP where it registers ≥ 3 of the n views, passes
@@ -74,6 +75,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from calib.align import first_view_gauge, gauge_ref_to_est
 from calib.cameras import Cameras
 from p2v.errors import P2VError
 from p2v.grid import GridPlacement
@@ -372,13 +374,6 @@ def input_rgb(sample: dict[str, Any], n: int) -> list[np.ndarray]:
     return [np.ascontiguousarray(v.permute(1, 2, 0).round().to(torch.uint8).numpy()) for v in x]
 
 
-def first_view_gauge(est: Cameras, gt: Cameras) -> tuple[float, np.ndarray]:
-    """``(s, M)`` with ``X_gt = s · M · X_est``, fixed by the first view's ground-truth camera alone."""
-    M = gt.R[0].double().T @ est.R[0].double()
-    s = float(gt.centers[0].double().norm() / est.centers[0].double().norm().clamp_min(1e-9))
-    return s, M.numpy()
-
-
 class CoherencePoses:
     """Silhouette coherence with SIFT pairs, no category prior; a reference-free frame (module docstring)."""
 
@@ -401,9 +396,7 @@ class CoherencePoses:
         except CoherencePoseError as e:
             return Poses(None, reason=f"silhouette coherence failed ({e})", seconds=time.perf_counter() - t0, branch="none")
         gt = obj.gt_cameras[:n]
-        s, M = first_view_gauge(res.cameras, gt)
-        to_est = np.eye(4)
-        to_est[:3, :3] = M.T / s
+        to_est = gauge_ref_to_est(*first_view_gauge(res.cameras, gt, res.look_at))
         errors = relative_rotation_deg(res.cameras.R, gt.R)[1:].tolist()
         return Poses(res.cameras, list(range(n)), "silhouette coherence, first-view gauge", time.perf_counter() - t0, branch="coherence",
                      rotation_errors_deg=errors, grid=GridPlacement(obj.grid.resolution), to_grid=to_est)

@@ -10,8 +10,9 @@ same crops (:func:`calib.coherence_poses.match_views`) are posed by
 
 **Gauge.** Only poses relative to the first view are measured: the estimate and the data set's
 cameras are related by the similarity fixed by the first view's ground-truth camera alone
-(rotation ``R0_gtᵀ R0_est``, scale from camera 0's distance to the object's centre); there is
-no search against the ground-truth shape or the other cameras. Recorded per n:
+(:func:`calib.align.first_view_gauge`: rotation ``R0_gtᵀ R0_est``, the point the estimate's
+cameras look at onto the data set's origin, which its cameras look at, scale from camera 0's
+distance to that point); there is no search against the ground-truth shape or the other cameras. Recorded per n:
 
 * rotation error of views 1…n−1 relative to view 0 (``angle(R_i R_0ᵀ, R_i,gt R_0,gtᵀ)``), also
   modulo a half turn of the object about its vertical axis (what the silhouettes of a
@@ -46,6 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchlib import load
 
+from calib.align import first_view_gauge, gauge_ref_to_est
 from calib.cameras import Cameras
 from calib.coherence_poses import (
     CoherencePoseError,
@@ -62,19 +64,13 @@ from p2v.io import atomic_path, write_json
 HALF_TURN_Y = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64))
 GAUGE = (
     "rotations relative to the first view; the estimate is put in the data set's frame by the similarity fixed by the "
-    "first view's ground-truth camera only (rotation R0_gt^T R0_est, scale from camera 0's distance to the object centre): "
+    "first view's ground-truth camera only (rotation R0_gt^T R0_est; the point the estimate's cameras look at onto the "
+    "data set's origin, which its cameras look at; scale from camera 0's distance to that point): "
     "no search against the ground-truth shape or the other cameras"
 )
 
 
-def gauge_similarity(est: Cameras, gt: Cameras) -> tuple[float, torch.Tensor]:
-    """``(s, M)`` with ``X_gt = s · M · X_est``, from the first view's cameras alone (module docstring)."""
-    M = gt.R[0].double().T @ est.R[0].double()
-    s = float(gt.centers[0].double().norm() / est.centers[0].double().norm().clamp_min(1e-9))
-    return s, M
-
-
-def pose_errors(est: Cameras, gt: Cameras) -> dict[str, list[float]]:
+def pose_errors(est: Cameras, gt: Cameras, look_at: torch.Tensor | None = None) -> dict[str, list[float]]:
     """Relative rotation errors of views 1… (also modulo a half turn about the object's vertical axis) and centre errors (%)."""
     rot = relative_rotation_deg(est.R, gt.R)[1:]
     gt_flip = Cameras(gt.K, gt.R.double() @ HALF_TURN_Y, gt.t.double(), gt.size)
@@ -84,8 +80,8 @@ def pose_errors(est: Cameras, gt: Cameras) -> dict[str, list[float]]:
         R[i] = gt_flip.R[i]
         flips.append(float(relative_rotation_deg(est.R, R)[i]))
     sym = np.minimum(rot.numpy(), np.asarray(flips))
-    s, M = gauge_similarity(est, gt)
-    C = s * est.centers.double() @ M.T
+    s, M, L = first_view_gauge(est, gt, look_at)
+    C = s * (est.centers.double() - torch.from_numpy(L)) @ torch.from_numpy(M).T
     cen = 100 * (C - gt.centers.double()).norm(dim=-1) / gt.centers.double().norm(dim=-1)
     return {"rotation_deg": rot.tolist(), "rotation_mod_half_turn_deg": sym.tolist(), "center_pct": cen[1:].tolist(), "gauge_scale": [s]}
 
@@ -247,7 +243,7 @@ def run_set(name: str, root: str, views: tuple[int, ...], options: CoherencePose
                     feat_seconds[n].append(t1 - t0)
                     pairs_found[n].append(len(pairs))
                     ambiguous[n].append(bool(est.report["ambiguous"]))
-                    e = pose_errors(est.cameras, gt[:n])
+                    e = pose_errors(est.cameras, gt[:n], est.look_at)
                     for k, v in e.items():
                         errors[n][k].extend(v)
                     row["views"][str(n)] = {"rotation_deg": e["rotation_deg"], "gauge_scale": e["gauge_scale"][0], "score": est.score, "pairs": len(pairs), "feature_cpu_s": c1 - c0}
@@ -273,9 +269,7 @@ def run_set(name: str, root: str, views: tuple[int, ...], options: CoherencePose
                         ious[("uncalibrated", n)].append(_iou(u_pred[n][0], gt_vox))
                         ious[("calibrated-gt", n)].append(_iou(_calibrated(models["cal"], sample, masks[:n], gt[:n], grid), gt_vox))
                         own = GridPlacement(32)
-                        s, M = gauge_similarity(est.cameras, gt[:n])
-                        to_est = np.eye(4)
-                        to_est[:3, :3] = (M.T / s).numpy()
+                        to_est = gauge_ref_to_est(*first_view_gauge(est.cameras, gt[:n], est.look_at))
                         prob = _calibrated(models["cal"], sample, masks[:n], est.cameras, own)
                         ious[("calibrated-coherence", n)].append(_iou(resample_to_frame(prob, own, grid, to_est), gt_vox))
                 per_object.append(row)

@@ -474,3 +474,24 @@ def test_too_few_images_raise_pose_estimation_error(rendered_views):
         estimate_poses([folder / "00.png"], None)
     with pytest.raises(P2VError, match="cannot read image"):
         estimate_poses([folder / "00.png", folder / "missing.png"], None)
+
+
+def test_first_view_gauge_puts_camera_0_on_camera_0_and_undoes_a_similarity():
+    """Cameras moved by a similarity whose origin is off their look-at point: given that point,
+    the first view's camera alone gives back the similarity exactly (camera 0 onto camera 0)."""
+    from calib.align import first_view_gauge, gauge_ref_to_est
+
+    ref = r2n2_cameras(np.array([[30.0, 27.0, 0, 0.8, 25], [150.0, 25.0, 0, 0.7, 25], [260.0, 30.0, 0, 0.9, 25]]), 137)
+    a = math.radians(70.0)
+    Ry = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    sim = Sim3(0.6, Ry, np.array([0.05, -0.08, 0.02]))  # X_est = sim(X_ref): the ref origin goes to sim.t
+    est = sim.apply_cameras(ref)
+    s, M, L = first_view_gauge(est, ref, look_at=torch.tensor(sim.t))
+    T = gauge_ref_to_est(s, M, L)
+    pts = np.random.default_rng(0).normal(size=(20, 3))
+    np.testing.assert_allclose(pts @ T[:3, :3].T + T[:3, 3], sim.apply_points(pts), atol=1e-6)
+    C = s * (est.centers.double().numpy() - L) @ M.T
+    np.testing.assert_allclose(C, ref.centers.double().numpy(), atol=1e-6)
+    # sending the estimate's origin to the reference origin instead misses by the offset
+    s0, M0, L0 = first_view_gauge(est, ref)
+    assert np.abs(s0 * (est.centers.double().numpy() - L0) @ M0.T - ref.centers.double().numpy()).max() > 0.05
