@@ -85,6 +85,16 @@ class LSMConfig:
             reconstructed as without one. 0 (the default) always uses it. An inference
             choice: the model is trained with the prior dropped at random, so both modes are
             trained.
+        prior_blend: with ``prior_input``: per view count, the prior's weight ``w`` in an average
+            of the output with the prior where the prior is used, ``(1 − w)·σ(logits) + w·prior``
+            (``w = prior_blend[min(V, len) − 1]`` for ``V`` views); ``()`` (the default): the
+            network's output as it is. An inference choice, as the gate (chosen on validation
+            data by ``scripts/bench_prior_gate.py``): where the silhouettes say little (one or two
+            views) the two reconstructions' errors differ, and their average beats either.
+        prior_blend_containment: ... only for samples whose prior has at least this
+            containment (the fraction of its mass inside the visual hull; needs ``hull_input``):
+            a prior that fits the silhouettes well is one of an object like those Pix2Vox++
+            learnt; 0: wherever the prior is used.
     """
 
     encoder: str = "unet"
@@ -102,6 +112,8 @@ class LSMConfig:
     prior_input: bool = False
     hull_footprint: bool = False
     prior_gate: float = 0.0
+    prior_blend: tuple[float, ...] = ()
+    prior_blend_containment: float = 0.0
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -118,6 +130,19 @@ class LSMConfig:
             raise ValueError("prior_gate needs prior_input and hull_input")
         if self.unet3d_channels is not None:
             object.__setattr__(self, "unet3d_channels", tuple(int(c) for c in self.unet3d_channels))
+        object.__setattr__(self, "prior_blend", tuple(float(w) for w in self.prior_blend))
+        if any(not 0.0 <= w <= 1.0 for w in self.prior_blend):
+            raise ValueError(f"prior_blend weights must be in [0, 1], got {list(self.prior_blend)}")
+        if self.prior_blend and not self.prior_input:
+            raise ValueError("prior_blend needs prior_input")
+        if not 0.0 <= self.prior_blend_containment <= 1.0:
+            raise ValueError(f"prior_blend_containment must be in [0, 1], got {self.prior_blend_containment}")
+        if self.prior_blend_containment > 0 and not self.hull_input:
+            raise ValueError("prior_blend_containment needs hull_input")
+
+    def blend_weight(self, views: int) -> float:
+        """The prior's weight in the output at ``views`` views (``prior_blend``; 0 without)."""
+        return self.prior_blend[min(views, len(self.prior_blend)) - 1] if self.prior_blend else 0.0
 
     @property
     def levels3d(self) -> tuple[int, ...]:
@@ -144,6 +169,7 @@ class LSMConfig:
         d = asdict(self)
         if d["unet3d_channels"] is not None:
             d["unet3d_channels"] = list(d["unet3d_channels"])
+        d["prior_blend"] = list(d["prior_blend"])
         return d
 
     @staticmethod
@@ -182,6 +208,8 @@ class LSMOutput:
             given and not gated out, ``LSMConfig.prior_gate``); ``None`` otherwise.
         prior_containment: ``(B,)`` the fraction of each prior's occupancy mass inside the
             visual hull (``prior_input`` with ``hull_input`` and a prior given); ``None`` otherwise.
+        prior_blended: ``(B,)`` bool, whether each sample's output was averaged with its prior
+            (``LSMConfig.prior_blend``); ``None`` where no weight applies.
     """
 
     logits: Tensor
@@ -189,6 +217,7 @@ class LSMOutput:
     weights: Tensor | None
     prior_used: Tensor | None = None
     prior_containment: Tensor | None = None
+    prior_blended: Tensor | None = None
 
 
 class LSMFusionNet(nn.Module):
@@ -279,7 +308,14 @@ class LSMFusionNet(nn.Module):
             logits = self.unet3d(torch.cat([fused, extra], dim=1)) + 10.0 * self.grid_skip(extra)[:, 0]
         else:
             logits = self.unet3d(fused)
-        return LSMOutput(logits=logits, volume=torch.sigmoid(logits), weights=weights, prior_used=used, prior_containment=containment)
+        volume = torch.sigmoid(logits)
+        w = cfg.blend_weight(images.shape[1])
+        blend = used if (containment is None or cfg.prior_blend_containment <= 0) else used & (containment >= cfg.prior_blend_containment)
+        if w > 0 and prior is not None and bool(blend.any()):
+            mixed = (1.0 - w) * volume + w * prior.to(volume.dtype).clamp(0, 1)
+            volume = torch.where(blend.view(-1, 1, 1, 1), mixed, volume)
+            logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)
+        return LSMOutput(logits=logits, volume=volume, weights=weights, prior_used=used, prior_containment=containment, prior_blended=blend if w > 0 and prior is not None else None)
 
     def fused_grid(
         self,

@@ -214,6 +214,8 @@ def reconstruct_calibrated(
     info: dict = {"views": int(images.shape[0])}
     if getattr(net.config, "prior_input", False):
         info["prior"] = prior_note(out, getattr(net.config, "prior_gate", 0.0), given=prior is not None, gated=gate_prior)
+        if getattr(out, "prior_blended", None) is not None and bool(out.prior_blended[0]):
+            info["prior"]["blend"] = net.config.blend_weight(int(images.shape[0]))  # the output is (1 − w)·network + w·prior
     return Reconstruction(prob, placement, "calibrated", info)
 
 

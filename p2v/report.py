@@ -336,7 +336,8 @@ def build_report_html(
     if prior:
         used = "used" if prior.get("used") else "not used" + (f" ({prior['reason']})" if prior.get("reason") else "")
         share = f"; {100 * prior['containment']:.0f} % of it inside the visual hull" if isinstance(prior.get("containment"), (int, float)) and prior.get("used") else ""
-        facts.append(("uncalibrated prior (Pix2Vox++)", used + share))
+        mix = f"; the output averages it in at weight {prior['blend']:g}" if isinstance(prior.get("blend"), (int, float)) else ""
+        facts.append(("uncalibrated prior (Pix2Vox++)", used + share + mix))
     facts.append(("grid", f"{placement.resolution}³, {int(occupied.sum())} voxels at p ≥ {threshold:g}"))
     calibrated = route.startswith("calibrated")
     reason = report.get("fallback_reason") or (None if calibrated else report.get("pose_reason"))

@@ -26,6 +26,7 @@ containment, per set, with the threshold).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -68,14 +69,46 @@ def measure(model, prior, root: str, split: str, views: list[int], max_per_categ
                 "containment": float(with_p.prior_containment[0]),
                 "with": float(iou(with_p.volume.float(), gt, thresholds=(0.3,))[0, 0]),
                 "without": float(iou(without.volume.float(), gt, thresholds=(0.3,))[0, 0]),
+                # the output averaged with the prior, weight w on the prior (w = 1: Pix2Vox++ alone)
+                "blend": [float(iou(((1 - w) * with_p.volume.float() + w * p.float()), gt, thresholds=(0.3,))[0, 0]) for w in BLEND_GRID],
             }
         records.append(rec)
     return records
 
 
-def gated(records: list[dict[str, Any]], v: int, tau: float) -> float:
-    vals = [r["views"][v]["with"] if r["views"][v]["containment"] >= tau else r["views"][v]["without"] for r in records]
+BLEND_GRID = tuple(round(0.1 * k, 1) for k in range(11))
+
+
+BLEND_CONTAINMENT_GRID = tuple(round(0.6 + 0.05 * k, 2) for k in range(8))
+
+
+def gated(records: list[dict[str, Any]], v: int, tau: float, blend: float = 0.0, blend_from: float = 0.0) -> float:
+    """Mean IoU with the prior used where containment reaches ``tau`` (and, where it reaches
+    ``blend_from`` too, the output averaged with it at weight ``blend``), the model without it elsewhere."""
+    k = BLEND_GRID.index(round(blend, 1))
+
+    def one(x: dict[str, Any]) -> float:
+        if x["containment"] < tau:
+            return x["without"]
+        return x["blend"][k] if x["containment"] >= blend_from else x["with"]
+
+    vals = [one(r["views"][v]) for r in records]
     return float(np.mean(vals)) if vals else float("nan")
+
+
+def choose_blend(records: list[dict[str, Any]], views: list[int], tau: float) -> tuple[float, dict[int, float]]:
+    """``(blend_from, weights)``: the containment from which the output is averaged with the
+    prior and, per view count, the prior's weight, with the highest mean IoU over ``views``
+    (ties: the higher containment, the lower weight: the model's own output kept most)."""
+    best = None
+    for c in BLEND_CONTAINMENT_GRID:
+        if c < tau:
+            continue
+        weights = {v: float(BLEND_GRID[int(np.argmax([gated(records, v, tau, w, c) for w in BLEND_GRID]))]) for v in views}
+        score = float(np.mean([gated(records, v, tau, weights[v], c) for v in views]))
+        if best is None or score > best[0] + 1e-9:
+            best = (score, c, weights)
+    return (best[1], best[2]) if best else (tau, {v: 0.0 for v in views})
 
 
 def choose_threshold(records: list[dict[str, Any]], views: list[int], grid: np.ndarray) -> float:
@@ -84,14 +117,17 @@ def choose_threshold(records: list[dict[str, Any]], views: list[int], grid: np.n
     return float(grid[int(np.argmax(scores))])
 
 
-def summarise(records: list[dict[str, Any]], views: list[int], tau: float) -> dict[str, Any]:
+def summarise(records: list[dict[str, Any]], views: list[int], tau: float, blend: dict[int, float] | None = None, blend_from: float = 0.0) -> dict[str, Any]:
     out = {}
     for v in views:
         rows = [r["views"][v] for r in records]
         out[v] = {
             "with_prior": float(np.mean([r["with"] for r in rows])),
             "without_prior": float(np.mean([r["without"] for r in rows])),
+            "prior_alone": float(np.mean([r["blend"][-1] for r in rows])),
             "gated": gated(records, v, tau),
+            "gated_blend": gated(records, v, tau, (blend or {}).get(v, 0.0), blend_from),
+            "share_blended": float(np.mean([r["containment"] >= max(tau, blend_from) for r in rows])) if (blend or {}).get(v, 0.0) > 0 else 0.0,
             "oracle": float(np.mean([max(r["with"], r["without"]) for r in rows])),
             "share_gated_out": float(np.mean([r["containment"] < tau for r in rows])),
             "containment_median": float(np.median([r["containment"] for r in rows])),
@@ -138,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--select-max-objects-per-category", type=int, default=6)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", required=True, help="output stem (OUT.json, OUT.png)")
+    ap.add_argument("--from-records", default=None, metavar="JSON", help="choose and report from the per-object records of an earlier run's OUT.json (no reconstruction)")
     args = ap.parse_args(argv)
 
     import torch
@@ -149,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     from p2v.routes import UncalibratedPrior
 
     torch.set_num_threads(args.threads)
+    if args.from_records:
+        return report_from_records(args)
     net, meta = load_checkpoint(resolve_model(args.checkpoint, "calibrated"))
     cfg = net.config
     if not (getattr(cfg, "prior_input", False) and getattr(cfg, "hull_input", False)):
@@ -162,12 +201,15 @@ def main(argv: list[str] | None = None) -> int:
     sel = measure(model, prior, sel_root, sel_split, args.views, args.select_max_objects_per_category)
     grid = np.round(np.arange(0.50, 1.0001, 0.01), 2)
     tau = choose_threshold(sel, args.views, grid)
+    blend_from, blend = choose_blend(sel, args.views, tau)
     results: dict[str, Any] = {
         "checkpoint": args.checkpoint or "bundled",
         "machine": describe(),
         "views": args.views,
         "threshold": tau,
-        "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau), "records": sel},
+        "blend": {"containment": blend_from, "weights": {str(v): w for v, w in blend.items()}},
+        "blend_grid": list(BLEND_GRID),
+        "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau, blend, blend_from), "records": sel},
         "sets": {},
         "note": "IoU@0.3, data set's cameras; containment = prior mass inside the visual hull of the silhouettes (inputs only)",
     }
@@ -177,18 +219,57 @@ def main(argv: list[str] | None = None) -> int:
         name, _, spec = item.partition("=")
         root, split = _parse_root(spec, "test")
         recs = measure(model, prior, root, split, args.views, args.max_objects_per_category)
-        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau), "records": recs}
+        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau, blend, blend_from), "records": recs}
         results["seconds"] = time.perf_counter() - t0
         write_json(out.with_suffix(".json"), results)
     results["seconds"] = time.perf_counter() - t0
+    finish(results, args.views, out)
+    return 0
+
+
+def _int_views(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{**r, "views": {int(k): v for k, v in r["views"].items()}} for r in records]
+
+
+def report_from_records(args) -> int:
+    """Choose the gate and the average again from the records of an earlier run (``--from-records``)."""
+    old = json.loads(Path(args.from_records).read_text())
+    sel = _int_views(old["select"]["records"])
+    views = [int(v) for v in old["views"]]
+    tau = choose_threshold(sel, views, np.round(np.arange(0.50, 1.0001, 0.01), 2))
+    blend_from, blend = choose_blend(sel, views, tau)
+    results = {
+        **{k: old[k] for k in ("checkpoint", "machine", "note") if k in old},
+        "views": views,
+        "threshold": tau,
+        "blend": {"containment": blend_from, "weights": {str(v): w for v, w in blend.items()}},
+        "blend_grid": list(BLEND_GRID),
+        "select": {"name": old["select"]["name"], "summary": summarise(sel, views, tau, blend, blend_from), "records": sel},
+        "sets": {},
+        "from_records": Path(args.from_records).name,
+    }
+    for name, entry in old["sets"].items():
+        recs = _int_views(entry["records"])
+        results["sets"][name] = {**{k: entry[k] for k in ("root", "split") if k in entry}, "summary": summarise(recs, views, tau, blend, blend_from), "records": recs}
+    finish(results, views, Path(args.out))
+    return 0
+
+
+def finish(results: dict[str, Any], views: list[int], out: Path) -> None:
+    """Write OUT.json and OUT.png and print the summary."""
+    from p2v.io import write_json
+
+    out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out.with_suffix(".json"), results)
+    sel = results["select"]["records"]
+    tau = results["threshold"]
+    blend_from, blend = results["blend"]["containment"], {int(v): w for v, w in results["blend"]["weights"].items()}
     results_plot = {**results, "sets": {results["select"]["name"]: {"records": sel}, **results["sets"]}}
-    plot(results_plot, args.views, out.with_suffix(".png"))
-    print(f"threshold {tau:.2f} (chosen on {results['select']['name']})")
+    plot(results_plot, views, out.with_suffix(".png"))
+    print(f"threshold {tau:.2f}, averaged with the prior from containment {blend_from:.2f} at weights " + " ".join(f"{v}v {w:.1f}" for v, w in blend.items()) + f" (chosen on {results['select']['name']})")
     for name, entry in [(results["select"]["name"], results["select"])] + list(results["sets"].items()):
         s = entry["summary"]
-        print(f"{name}: " + "  ".join(f"{v}v with {s[v]['with_prior']:.3f} without {s[v]['without_prior']:.3f} gated {s[v]['gated']:.3f} (out {s[v]['share_gated_out']:.0%})" for v in args.views))
-    return 0
+        print(f"{name}: " + "  ".join(f"{v}v with {s[v]['with_prior']:.3f} without {s[v]['without_prior']:.3f} gated {s[v]['gated']:.3f} (out {s[v]['share_gated_out']:.0%}) +average {s[v]['gated_blend']:.3f} ({s[v]['share_blended']:.0%}) prior {s[v]['prior_alone']:.3f}" for v in views))
 
 
 if __name__ == "__main__":

@@ -24,6 +24,8 @@ def main() -> None:
     ap.add_argument("--test-iou", type=json.loads, default=None, help='JSON {"views": iou}, e.g. \'{"1": 0.41}\'')
     ap.add_argument("--note", default="")
     ap.add_argument("--prior-gate", type=float, default=None, help="calibrated: LSMConfig.prior_gate of the shipped model (scripts/bench_prior_gate.py chooses it)")
+    ap.add_argument("--prior-blend", type=float, nargs="+", default=None, metavar="W", help="calibrated: LSMConfig.prior_blend, the prior's weight in the output at 1, 2, … views (scripts/bench_prior_gate.py chooses it)")
+    ap.add_argument("--prior-blend-containment", type=float, default=None, help="calibrated: LSMConfig.prior_blend_containment (scripts/bench_prior_gate.py chooses it)")
     args = ap.parse_args()
 
     from p2v.checkpoint import BUNDLED, WEIGHTS_DIR, load_checkpoint, save_checkpoint
@@ -31,12 +33,13 @@ def main() -> None:
     model, meta = load_checkpoint(args.checkpoint)
     if meta["route"] != args.route:
         raise SystemExit(f"checkpoint is of the {meta['route']} route, not {args.route}")
-    if args.prior_gate is not None:
+    if args.prior_gate is not None or args.prior_blend is not None or args.prior_blend_containment is not None:
         import dataclasses
 
         if args.route != "calibrated":
-            raise SystemExit("--prior-gate is for calibrated models")
-        model.config = dataclasses.replace(model.config, prior_gate=args.prior_gate)  # validated by LSMConfig
+            raise SystemExit("--prior-gate and --prior-blend… are for calibrated models")
+        changes = {"prior_gate": args.prior_gate, "prior_blend": tuple(args.prior_blend) if args.prior_blend is not None else None, "prior_blend_containment": args.prior_blend_containment}
+        model.config = dataclasses.replace(model.config, **{k: v for k, v in changes.items() if v is not None})  # validated by LSMConfig
         meta["model_config"] = model.config.to_dict()
     train_cfg = dict(meta.get("train_config", {}))
     for key in ("data", "out", "init_from"):  # keep no paths of the training machine

@@ -281,3 +281,34 @@ def test_prior_gate_drops_a_prior_that_contradicts_the_silhouettes():
     torch.testing.assert_close(ungated.logits, plain.logits)
     assert ungated.prior_used.tolist() == [True, True]
     assert float((plain.logits[1] - none.logits[1]).abs().max()) > 1e-3
+
+
+def test_prior_blend_averages_the_output_with_the_prior_where_it_is_used():
+    """``prior_blend``: per view count the prior's weight in the output, only where the gate lets it in."""
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="prior_blend needs"):
+        LSMConfig(**SMALL, prior_blend=(0.5,))
+    with pytest.raises(ValueError, match="prior_blend weights"):
+        LSMConfig(**SMALL, prior_input=True, prior_blend=(1.5,))
+    cfg = LSMConfig(**SMALL, prior_input=True, hull_input=True, prior_gate=0.8)
+    blend = LSMConfig(**{**cfg.to_dict(), "prior_blend": [0.5, 0.25]})
+    assert blend.prior_blend == (0.5, 0.25) and LSMConfig.from_dict(blend.to_dict()) == blend
+    assert [blend.blend_weight(v) for v in (1, 2, 3, 8)] == [0.5, 0.25, 0.25, 0.25] and cfg.blend_weight(2) == 0.0
+    model = LSMFusionNet(cfg).eval()
+    blended = LSMFusionNet(blend).eval()
+    blended.load_state_dict(model.state_dict())
+    b = _batch(b=2, v=2)
+    b["masks"] = torch.ones_like(b["masks"])
+    b["masks"][..., :24, :] = 0.0
+    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    prior = torch.zeros(2, 32, 32, 32)
+    prior[0, 12:20, 12:20, 12:20] = 1.0  # inside the hull: used
+    prior[1] = 1.0  # gated out
+    with torch.no_grad():
+        plain, out = model(*args, masks=b["masks"], prior=prior), blended(*args, masks=b["masks"], prior=prior)
+        none = blended(*args, masks=b["masks"])
+    assert out.prior_used.tolist() == [True, False]
+    torch.testing.assert_close(out.volume[0], 0.75 * plain.volume[0] + 0.25 * prior[0])  # 2 views: weight 0.25
+    torch.testing.assert_close(torch.sigmoid(out.logits), out.volume, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(out.volume[1], plain.volume[1])  # gated out: the network's own output
+    torch.testing.assert_close(none.volume, model(*args, masks=b["masks"]).volume)  # no prior: nothing to blend
