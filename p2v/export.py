@@ -51,8 +51,81 @@ def _check_placement(v: np.ndarray, placement: GridPlacement) -> None:
 # --------------------------------------------------------------------------- meshes
 
 
-def volume_to_mesh(prob, placement: GridPlacement, level: float = DEFAULT_LEVEL):
-    """Marching-cubes surface of ``prob (R, R, R)`` at ``level`` as a ``trimesh.Trimesh`` in the object frame.
+class SurfaceMesh:
+    """A triangle mesh as arrays, written to .obj, .ply and .glb by numpy alone.
+
+    What :meth:`p2v.Reconstruction.save` writes: importing trimesh costs half a second, most of
+    what a one-photo reconstruction takes beside torch. ``vertices (N, 3)``, ``faces (M, 3)``
+    (counter-clockwise seen from outside); :meth:`to_trimesh` for everything else.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self.vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+        self.faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+
+    def to_trimesh(self):
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+    def export(self, path, file_type: str) -> None:
+        """Write to ``path`` as ``file_type`` (obj, ply or glb)."""
+        writers = {"obj": self._obj, "ply": self._ply, "glb": self._glb}
+        if file_type not in writers:
+            raise ValueError(f"unsupported mesh format {file_type!r}")
+        with open(path, "wb") as f:
+            f.write(writers[file_type]())
+
+    def _obj(self) -> bytes:
+        lines = ["# p2v reconstruction"]
+        lines += [f"v {x:.7g} {y:.7g} {z:.7g}" for x, y, z in self.vertices.tolist()]
+        lines += [f"f {a} {b} {c}" for a, b, c in (self.faces + 1).tolist()]
+        return ("\n".join(lines) + "\n").encode()
+
+    def _ply(self) -> bytes:
+        head = (
+            f"ply\nformat binary_little_endian 1.0\nelement vertex {len(self.vertices)}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            f"element face {len(self.faces)}\nproperty list uchar int vertex_indices\nend_header\n"
+        )
+        face = np.zeros(len(self.faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        face["n"], face["i"] = 3, self.faces
+        return head.encode() + self.vertices.astype("<f4").tobytes() + face.tobytes()
+
+    def _glb(self) -> bytes:
+        """glTF 2.0 binary: one mesh of float32 positions and uint32 indices (no mesh when empty)."""
+        import json
+        import struct
+
+        gltf: dict = {"asset": {"version": "2.0", "generator": "p2v"}, "scene": 0, "scenes": [{"nodes": []}]}
+        binary = b""
+        if len(self.faces):
+            pos = self.vertices.astype("<f4")
+            idx = self.faces.astype("<u4").reshape(-1)
+            pb, ib = pos.tobytes(), idx.tobytes()
+            binary = pb + ib
+            gltf.update(
+                scenes=[{"nodes": [0]}],
+                nodes=[{"mesh": 0}],
+                meshes=[{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1, "mode": 4}]}],
+                accessors=[
+                    {"bufferView": 0, "componentType": 5126, "count": len(pos), "type": "VEC3", "min": pos.min(0).tolist(), "max": pos.max(0).tolist()},
+                    {"bufferView": 1, "componentType": 5125, "count": len(idx), "type": "SCALAR"},
+                ],
+                bufferViews=[{"buffer": 0, "byteOffset": 0, "byteLength": len(pb), "target": 34962}, {"buffer": 0, "byteOffset": len(pb), "byteLength": len(ib), "target": 34963}],
+                buffers=[{"byteLength": len(binary)}],
+            )
+        js = json.dumps(gltf, separators=(",", ":")).encode()
+        js += b" " * (-len(js) % 4)
+        binary += b"\0" * (-len(binary) % 4)
+        chunks = struct.pack("<II", len(js), 0x4E4F534A) + js
+        if binary:
+            chunks += struct.pack("<II", len(binary), 0x004E4942) + binary
+        return struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks
+
+
+def volume_to_surface(prob, placement: GridPlacement, level: float = DEFAULT_LEVEL) -> SurfaceMesh:
+    """Marching-cubes surface of ``prob (R, R, R)`` at ``level`` as a :class:`SurfaceMesh` in the object frame.
 
     The grid is padded by one empty voxel so that the surface is closed even where the
     shape touches the border. A marching-cubes vertex at continuous index ``i`` (voxel
@@ -60,7 +133,6 @@ def volume_to_mesh(prob, placement: GridPlacement, level: float = DEFAULT_LEVEL)
     counter-clockwise seen from outside (positive volume, outward normals). When no voxel
     exceeds ``level`` the result is an empty mesh and a warning is logged.
     """
-    import trimesh
     from skimage.measure import marching_cubes
 
     v = _volume_numpy(prob)
@@ -68,12 +140,17 @@ def volume_to_mesh(prob, placement: GridPlacement, level: float = DEFAULT_LEVEL)
     vmax = float(v.max()) if v.size else 0.0
     if vmax <= level:
         log.warning("the reconstruction is empty: no voxel probability exceeds %.3g (max %.3g); writing an empty mesh", level, vmax)
-        return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
+        return SurfaceMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
     verts, faces, _, _ = marching_cubes(np.pad(v, 1, mode="constant", constant_values=0.0), level=level)
     world = placement.index_to_world(verts.astype(np.float64) - 1.0)
     # skimage winds triangles so that their right-hand normals point into the solid
     # (high values); reverse them for outward normals.
-    return trimesh.Trimesh(world, faces[:, ::-1].astype(np.int64), process=False)
+    return SurfaceMesh(world, faces[:, ::-1].astype(np.int64))
+
+
+def volume_to_mesh(prob, placement: GridPlacement, level: float = DEFAULT_LEVEL):
+    """:func:`volume_to_surface` as a ``trimesh.Trimesh`` (object frame, closed, outward normals)."""
+    return volume_to_surface(prob, placement, level).to_trimesh()
 
 
 def save_mesh(mesh, path: str | os.PathLike) -> Path:

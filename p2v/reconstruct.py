@@ -103,7 +103,7 @@ class Reconstruction:
         ``preview.png`` and ``report.html``: a failure there is a line in :attr:`warnings`
         and the results stay. ``report.json`` is rewritten at the end with every file.
         """
-        from p2v.export import save_mesh, save_preview, save_voxels, transform_mesh
+        from p2v.export import save_mesh, save_preview, save_voxels, transform_mesh, volume_to_surface
         from p2v.io import write_json
 
         formats = check_formats(formats)
@@ -111,12 +111,12 @@ class Reconstruction:
         report = self.report
         report["files"] = files = [str(p) for p in save_voxels(self.probabilities, self.placement, out, "reconstruction", self.threshold).values()]
         write_json(out / "report.json", report)
-        mesh = self.to_mesh()
+        mesh = volume_to_surface(self.probabilities, self.placement, level=self.threshold)  # no trimesh import
         for fmt in formats:
             files.append(str(save_mesh(mesh, out / f"reconstruction.{fmt}")))
         if self.colmap_similarity is not None:
             inv = np.linalg.inv(self.colmap_similarity.matrix())
-            files.append(str(save_mesh(transform_mesh(mesh, inv), out / "reconstruction_colmap_frame.ply")))
+            files.append(str(save_mesh(transform_mesh(mesh.to_trimesh(), inv), out / "reconstruction_colmap_frame.ply")))
             report["similarity_grid_to_colmap"] = inv.tolist()
         if preview:
             try:

@@ -253,3 +253,11 @@ def test_many_views_are_chunked_and_fused_exactly():
         whole = model(small[None]).volume[0].numpy()
     assert rec.probabilities.shape == (32, 32, 32)
     assert np.abs(chunked - whole).max() <= 1e-5
+
+
+def test_compare_command_route_names_are_the_compare_modules():
+    """The parser lists the routes without importing p2v.compare (and torch): the two lists agree."""
+    from p2v.commands.compare import DEFAULT_ROUTES, ROUTE_NAMES
+    from p2v.compare import ROUTES, CompareConfig
+
+    assert ROUTE_NAMES == tuple(ROUTES) and DEFAULT_ROUTES == tuple(CompareConfig.routes)

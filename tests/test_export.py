@@ -66,6 +66,22 @@ def test_empty_volume_gives_empty_mesh_and_a_warning(caplog, tmp_path):
 
 
 @pytest.mark.parametrize("ext", [".obj", ".ply", ".glb"])
+def test_numpy_written_meshes_reload_as_the_same_surface(tmp_path, ext):
+    """SurfaceMesh writes (what ``p2v reconstruct`` saves, no trimesh import): trimesh reads back
+    the same vertices, faces and winding; an empty surface is still a valid file."""
+    from p2v.export import volume_to_surface
+
+    surf = volume_to_surface(sphere_volume(), PLACEMENT, level=0.5)
+    path = save_mesh(surf, tmp_path / f"sphere{ext}")
+    back = trimesh.load(path, force="mesh", process=False)
+    np.testing.assert_array_equal(back.faces, surf.faces)
+    np.testing.assert_allclose(back.vertices, surf.vertices, atol=1e-6)
+    assert back.is_watertight and back.volume == pytest.approx(surf.to_trimesh().volume, rel=1e-5) and back.volume > 0
+    empty = save_mesh(volume_to_surface(np.zeros((8, 8, 8), np.float32), GridPlacement(8)), tmp_path / f"empty{ext}")
+    assert len(trimesh.load(empty, force="mesh", process=False).faces) == 0
+
+
+@pytest.mark.parametrize("ext", [".obj", ".ply", ".glb"])
 def test_saved_meshes_reload(sphere_mesh, tmp_path, ext):
     path = save_mesh(sphere_mesh, tmp_path / f"sphere{ext}")
     back = trimesh.load(path, force="mesh", process=False)

@@ -301,3 +301,19 @@ def test_list_images_errors(tmp_path):
     (tmp_path / "c.json").write_text("{}")
     with pytest.raises(P2VError, match=r"c\.json.*not an image file name"):
         list_images([tmp_path / "c.json"])
+
+
+def test_fill_holes_matches_scipy():
+    """p2v.data.folder.fill_holes (OpenCV, for the masks: SciPy's ndimage is slow to import) is binary_fill_holes."""
+    from scipy.ndimage import binary_fill_holes
+
+    from p2v.data.folder import fill_holes
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        m = rng.random((30, 41)) > rng.uniform(0.3, 0.8)
+        np.testing.assert_array_equal(fill_holes(m), binary_fill_holes(m))
+    ring = np.zeros((9, 9), bool)
+    ring[2:7, 2:7] = True
+    ring[4, 4] = False
+    assert fill_holes(ring)[4, 4] and not fill_holes(np.zeros((5, 5), bool)).any()

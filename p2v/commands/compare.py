@@ -13,15 +13,22 @@ import argparse
 from pathlib import Path
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    from p2v.compare import ROUTES, CompareConfig
+# The names of p2v.compare.ROUTES and CompareConfig.routes (tests/test_cli.py checks they
+# agree): building the parser of every command must not import torch.
+ROUTE_NAMES = (
+    "uncalibrated", "calibrated-gt", "calibrated-colmap", "calibrated-colmap-free", "calibrated-shape",
+    "calibrated-coherence", "calibrated-auto", "visual-hull-gt", "visual-hull-shape", "visual-hull-colmap",
+)  # fmt: skip
+DEFAULT_ROUTES = ("uncalibrated", "calibrated-gt", "calibrated-colmap", "visual-hull-gt")
 
+
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("compare", help="compare the routes (uncalibrated, calibrated with each pose source, visual hull) on the same data", description=__doc__)
     p.add_argument("--data", required=True, help="data root in the ShapeNet/R2N2 layout (with ShapeNetRenderingHR for COLMAP)")
     p.add_argument("--split", dest="split_file")
     p.add_argument("--subset", default="test", choices=["train", "val", "test"])
     p.add_argument("--views", type=int, nargs="+", default=[1, 2, 4, 8])
-    p.add_argument("--routes", nargs="+", default=list(CompareConfig.routes), choices=list(ROUTES), help="rows of the table (default: %(default)s)")
+    p.add_argument("--routes", nargs="+", default=list(DEFAULT_ROUTES), choices=list(ROUTE_NAMES), help="rows of the table (default: %(default)s)")
     p.add_argument("--model", help="uncalibrated checkpoint (default: bundled)")
     p.add_argument("--lsm-model", help="calibrated checkpoint (default: bundled)")
     p.add_argument("--categories")

@@ -132,15 +132,25 @@ def detect_uniform_background(rgb: np.ndarray, max_spread: float = UNIFORM_MAX_S
 
 def _clean_mask(mask: np.ndarray) -> np.ndarray:
     """Drop speckle, keep the large connected parts, fill holes."""
-    from scipy.ndimage import binary_fill_holes
-
     m = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
     if n <= 1:
         return np.zeros_like(mask, bool)
     areas = stats[1:, cv2.CC_STAT_AREA]
     keep = np.flatnonzero(areas >= 0.05 * areas.max()) + 1
-    return binary_fill_holes(np.isin(labels, keep))
+    return fill_holes(np.isin(labels, keep))
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` with every background region that does not reach the image border filled
+    (as ``scipy.ndimage.binary_fill_holes``: background connected by edges), by OpenCV: SciPy's
+    ndimage takes 0.3 s to import, a tenth of a one-photo reconstruction."""
+    m = np.asarray(mask, bool)
+    if m.size == 0:
+        return m.copy()
+    _, labels = cv2.connectedComponents((~m).astype(np.uint8), connectivity=4)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    return ~np.isin(labels, border[border > 0])
 
 
 def mask_uniform(rgb: np.ndarray, colour: np.ndarray, spread: float) -> np.ndarray:
