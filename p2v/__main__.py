@@ -1,8 +1,6 @@
 """``python -m p2v ...``: the same command line as ``p2v ...``."""
 
-import sys
-
-from p2v.cli import main
+from p2v.cli import entry
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

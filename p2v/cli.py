@@ -45,13 +45,40 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+FAST_EXIT = ("reconstruct", "poses")
+"""One-shot commands the console script ends without the interpreter's teardown (:func:`entry`)."""
+_fast_exit = False
+
+
+def entry() -> None:
+    """The ``p2v`` console script and ``python -m p2v``: :func:`main`, then its exit status.
+
+    After :data:`FAST_EXIT` commands (every file they write is closed and renamed into place
+    before they return) the process ends with ``os._exit`` once the standard streams and the
+    logs are flushed: tearing down an interpreter that has imported torch takes 0.35 s, a
+    tenth of a one-photo reconstruction. :func:`main` itself (tests, other Python code) returns.
+    """
+    rc = main()
+    if _fast_exit:
+        import logging
+        import os
+
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
+
+
 def main(argv: list[str] | None = None) -> int:
+    global _fast_exit
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    _fast_exit = args.command in FAST_EXIT
     from p2v.errors import P2VError, user_message
 
     if args.log_verbose:
@@ -84,4 +111,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

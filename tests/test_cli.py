@@ -261,3 +261,22 @@ def test_compare_command_route_names_are_the_compare_modules():
     from p2v.compare import ROUTES, CompareConfig
 
     assert ROUTE_NAMES == tuple(ROUTES) and DEFAULT_ROUTES == tuple(CompareConfig.routes)
+
+
+def test_console_script_ends_one_shot_commands_fast_with_everything_written(checkpoints, tmp_path):
+    """``python -m p2v`` (the console script's entry): reconstruct ends by os._exit after
+    flushing, with its exit status, its printed lines and every file; an error is one line, 2."""
+    import subprocess
+    import sys
+
+    from p2v import cli
+
+    assert "reconstruct" in cli.FAST_EXIT and "train" not in cli.FAST_EXIT
+    out = tmp_path / "r"
+    run = subprocess.run([sys.executable, "-m", "p2v", "reconstruct", str(_views("02958343")[0]), "--model", str(checkpoints["uncalibrated"]), "--out", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.startswith("uncalibrated route: 1 image(s)") and str(out / "report.json") in run.stdout
+    assert json.loads((out / "report.json").read_text())["files"] and (out / "reconstruction.glb").stat().st_size > 0
+    bad = subprocess.run([sys.executable, "-m", "p2v", "reconstruct", str(tmp_path / "missing.jpg"), "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "missing.jpg" in bad.stderr
