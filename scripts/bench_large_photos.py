@@ -161,7 +161,7 @@ def run_stages(folder: Path, n: int) -> dict:
     from p2v.checkpoint import load_checkpoint, resolve_model
     from p2v.data.folder import compute_alpha, load_views, prepare_views
     from p2v.data.images import read_image
-    from p2v.export import save_mesh, save_preview, save_voxels, volume_to_mesh
+    from p2v.export import save_mesh, save_preview, save_voxels, volume_to_surface
     from p2v.io import write_json
     from p2v.reconstruct import reconstruct_uncalibrated
     from p2v.report import write_report_html
@@ -187,7 +187,7 @@ def run_stages(folder: Path, n: int) -> dict:
 
     def export():
         save_voxels(rec.probabilities, rec.placement, out, "reconstruction", 0.3)
-        mesh = volume_to_mesh(rec.probabilities, rec.placement, level=0.3)
+        mesh = volume_to_surface(rec.probabilities, rec.placement, level=0.3)  # as Reconstruction.save
         for fmt in ("obj", "ply", "glb"):
             save_mesh(mesh, out / f"reconstruction.{fmt}")
         return mesh
