@@ -310,12 +310,14 @@ class LSMFusionNet(nn.Module):
             logits = self.unet3d(fused)
         volume = torch.sigmoid(logits)
         w = cfg.blend_weight(images.shape[1])
-        blend = used if (containment is None or cfg.prior_blend_containment <= 0) else used & (containment >= cfg.prior_blend_containment)
-        if w > 0 and prior is not None and bool(blend.any()):
-            mixed = (1.0 - w) * volume + w * prior.to(volume.dtype).clamp(0, 1)
-            volume = torch.where(blend.view(-1, 1, 1, 1), mixed, volume)
-            logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)
-        return LSMOutput(logits=logits, volume=volume, weights=weights, prior_used=used, prior_containment=containment, prior_blended=blend if w > 0 and prior is not None else None)
+        blended = None
+        if w > 0 and prior is not None:
+            blended = used if (containment is None or cfg.prior_blend_containment <= 0) else used & (containment >= cfg.prior_blend_containment)
+            if bool(blended.any()):
+                mixed = (1.0 - w) * volume + w * prior.to(volume.dtype).clamp(0, 1)
+                volume = torch.where(blended.view(-1, 1, 1, 1), mixed, volume)
+                logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)
+        return LSMOutput(logits=logits, volume=volume, weights=weights, prior_used=used, prior_containment=containment, prior_blended=blended)
 
     def fused_grid(
         self,

@@ -80,6 +80,7 @@ BLEND_GRID = tuple(round(0.1 * k, 1) for k in range(11))
 
 
 BLEND_CONTAINMENT_GRID = tuple(round(0.6 + 0.05 * k, 2) for k in range(8))
+GATE_GRID = np.round(np.arange(0.50, 1.0001, 0.01), 2)
 
 
 def gated(records: list[dict[str, Any]], v: int, tau: float, blend: float = 0.0, blend_from: float = 0.0) -> float:
@@ -115,6 +116,19 @@ def choose_threshold(records: list[dict[str, Any]], views: list[int], grid: np.n
     """The threshold with the highest mean IoU over ``views`` (ties: the lowest, the prior kept most)."""
     scores = [np.mean([gated(records, v, t) for v in views]) for t in grid]
     return float(grid[int(np.argmax(scores))])
+
+
+def choose(records: list[dict[str, Any]], views: list[int]) -> dict[str, Any]:
+    """The gate threshold, then the average with the prior, chosen on ``records``: the results' choice entries."""
+    tau = choose_threshold(records, views, GATE_GRID)
+    blend_from, blend = choose_blend(records, views, tau)
+    return {"threshold": tau, "blend": {"containment": blend_from, "weights": {str(v): w for v, w in blend.items()}}, "blend_grid": list(BLEND_GRID)}
+
+
+def _summary_args(results: dict[str, Any]) -> tuple[float, dict[int, float], float]:
+    """``(tau, weights, blend_from)`` of a results dict (as :func:`summarise` takes them)."""
+    b = results["blend"]
+    return results["threshold"], {int(v): w for v, w in b["weights"].items()}, b["containment"]
 
 
 def summarise(records: list[dict[str, Any]], views: list[int], tau: float, blend: dict[int, float] | None = None, blend_from: float = 0.0) -> dict[str, Any]:
@@ -199,16 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     sel_root, sel_split = _parse_root(args.select, "val")
     sel = measure(model, prior, sel_root, sel_split, args.views, args.select_max_objects_per_category)
-    grid = np.round(np.arange(0.50, 1.0001, 0.01), 2)
-    tau = choose_threshold(sel, args.views, grid)
-    blend_from, blend = choose_blend(sel, args.views, tau)
-    results: dict[str, Any] = {
-        "checkpoint": args.checkpoint or "bundled",
-        "machine": describe(),
-        "views": args.views,
-        "threshold": tau,
-        "blend": {"containment": blend_from, "weights": {str(v): w for v, w in blend.items()}},
-        "blend_grid": list(BLEND_GRID),
+    results: dict[str, Any] = {"checkpoint": args.checkpoint or "bundled", "machine": describe(), "views": args.views, **choose(sel, args.views)}
+    tau, blend, blend_from = _summary_args(results)
+    results |= {
         "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau, blend, blend_from), "records": sel},
         "sets": {},
         "note": "IoU@0.3, data set's cameras; containment = prior mass inside the visual hull of the silhouettes (inputs only)",
@@ -236,14 +243,9 @@ def report_from_records(args) -> int:
     old = json.loads(Path(args.from_records).read_text())
     sel = _int_views(old["select"]["records"])
     views = [int(v) for v in old["views"]]
-    tau = choose_threshold(sel, views, np.round(np.arange(0.50, 1.0001, 0.01), 2))
-    blend_from, blend = choose_blend(sel, views, tau)
-    results = {
-        **{k: old[k] for k in ("checkpoint", "machine", "note") if k in old},
-        "views": views,
-        "threshold": tau,
-        "blend": {"containment": blend_from, "weights": {str(v): w for v, w in blend.items()}},
-        "blend_grid": list(BLEND_GRID),
+    results = {**{k: old[k] for k in ("checkpoint", "machine", "note") if k in old}, "views": views, **choose(sel, views)}
+    tau, blend, blend_from = _summary_args(results)
+    results |= {
         "select": {"name": old["select"]["name"], "summary": summarise(sel, views, tau, blend, blend_from), "records": sel},
         "sets": {},
         "from_records": Path(args.from_records).name,
@@ -262,8 +264,7 @@ def finish(results: dict[str, Any], views: list[int], out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out.with_suffix(".json"), results)
     sel = results["select"]["records"]
-    tau = results["threshold"]
-    blend_from, blend = results["blend"]["containment"], {int(v): w for v, w in results["blend"]["weights"].items()}
+    tau, blend, blend_from = _summary_args(results)
     results_plot = {**results, "sets": {results["select"]["name"]: {"records": sel}, **results["sets"]}}
     plot(results_plot, views, out.with_suffix(".png"))
     print(f"threshold {tau:.2f}, averaged with the prior from containment {blend_from:.2f} at weights " + " ".join(f"{v}v {w:.1f}" for v, w in blend.items()) + f" (chosen on {results['select']['name']})")
