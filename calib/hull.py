@@ -65,7 +65,9 @@ def silhouette_samples(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_siz
     return sampled[:, 0, 0]
 
 
-def dilate_to_footprint(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, center: Tensor, voxel_size: Tensor) -> Tensor:
+def dilate_to_footprint(
+    masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, center: Tensor, voxel_size: Tensor, fraction: float = 0.5
+) -> Tensor:
     """Silhouettes grown by half a voxel's image footprint, so that sampling them at voxel centres
     tests whether the voxel's projection *touches* the silhouette.
 
@@ -81,14 +83,18 @@ def dilate_to_footprint(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_si
         K, R: ``(N, 3, 3)``; t: ``(N, 3)``.
         center: ``(N, 3)`` the grid's centre in world coordinates (its depth sets the footprint).
         voxel_size: ``(N,)`` the side of one voxel in world units.
+        fraction: grow by this fraction of the footprint (0.5: touching; 0.25: a voxel counts
+            when its projection reaches halfway to its centre, sub-voxel evidence for thin parts).
 
     Returns:
         ``(N, 1, h, w)`` grown silhouettes.
     """
+    if fraction < 0:
+        raise ValueError(f"fraction must be >= 0, got {fraction}")
     n = masks.shape[0]
     z = (R.float() @ center.float().unsqueeze(-1)).squeeze(-1)[:, 2] + t.float()[:, 2]
     pixels = voxel_size.float() * K.float()[:, 0, 0].abs() / z.clamp_min(1e-6) * (masks.shape[-1] / image_size.float()[:, 0])
-    radius = torch.round(pixels / 2).clamp(0, 32).long()
+    radius = torch.round(pixels * fraction).clamp(0, 32).long()
     out = masks.clone()
     for r in radius.unique().tolist():
         if r > 0:

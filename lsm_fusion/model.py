@@ -78,6 +78,13 @@ class LSMConfig:
         hull_footprint: sample the silhouettes grown by half a voxel's footprint
             (:func:`calib.hull.dilate_to_footprint`): a voxel counts as inside a silhouette
             when its projection touches it, so thin parts and rims survive the hull.
+        hull_levels: more samplings of each view's silhouette, the mask grown by these fractions
+            of a voxel's image footprint (0: the mask as it is; the main sampling is at 0.5 with
+            ``hull_footprint``, else 0): with ``silhouette_input`` one more unprojected channel
+            each, with ``hull_input`` their product over views one more 3D U-Net input (and skip)
+            channel each. Sub-voxel evidence the touching hull throws away: on thin shapes at 8
+            views carving at a quarter footprint is 0.08 IoU above carving at half. Appended
+            after every other channel, so a model trained without them loads with them at zero.
         prior_gate: with ``prior_input`` and ``hull_input``: a sample's prior is used only when
             at least this fraction of its occupancy mass lies inside the visual hull (the
             product of the sampled silhouettes); below it the prior contradicts the
@@ -111,6 +118,7 @@ class LSMConfig:
     hull_input: bool = False
     prior_input: bool = False
     hull_footprint: bool = False
+    hull_levels: tuple[float, ...] = ()
     prior_gate: float = 0.0
     prior_blend: tuple[float, ...] = ()
     prior_blend_containment: float = 0.0
@@ -130,6 +138,11 @@ class LSMConfig:
             raise ValueError("prior_gate needs prior_input and hull_input")
         if self.unet3d_channels is not None:
             object.__setattr__(self, "unet3d_channels", tuple(int(c) for c in self.unet3d_channels))
+        object.__setattr__(self, "hull_levels", tuple(float(f) for f in self.hull_levels))
+        if any(not 0.0 <= f <= 1.0 for f in self.hull_levels):
+            raise ValueError(f"hull_levels must be in [0, 1], got {list(self.hull_levels)}")
+        if self.hull_levels and not self.needs_masks:
+            raise ValueError("hull_levels needs silhouette_input or hull_input")
         object.__setattr__(self, "prior_blend", tuple(float(w) for w in self.prior_blend))
         if any(not 0.0 <= w <= 1.0 for w in self.prior_blend):
             raise ValueError(f"prior_blend weights must be in [0, 1], got {list(self.prior_blend)}")
@@ -154,12 +167,13 @@ class LSMConfig:
     @property
     def unprojected_channels(self) -> int:
         """Channels of one view's unprojected grid: features + depth + validity."""
-        return self.feature_channels + int(self.depth_channel) + int(self.validity_channel) + int(self.silhouette_input)
+        silhouettes = (1 + len(self.hull_levels)) * int(self.silhouette_input)
+        return self.feature_channels + int(self.depth_channel) + int(self.validity_channel) + silhouettes
 
     @property
     def grid_extras(self) -> int:
-        """Channels added to the fused grid before the 3D U-Net: soft hull, hull, prior."""
-        return 2 * int(self.hull_input) + int(self.prior_input)
+        """Channels added to the fused grid before the 3D U-Net: soft hull, hull, prior, the hulls of ``hull_levels``."""
+        return (2 + len(self.hull_levels)) * int(self.hull_input) + int(self.prior_input)
 
     @property
     def needs_masks(self) -> bool:
@@ -170,6 +184,7 @@ class LSMConfig:
         if d["unet3d_channels"] is not None:
             d["unet3d_channels"] = list(d["unet3d_channels"])
         d["prior_blend"] = list(d["prior_blend"])
+        d["hull_levels"] = list(d["hull_levels"])
         return d
 
     @staticmethod
@@ -279,7 +294,7 @@ class LSMFusionNet(nn.Module):
         :class:`LSMOutput` at ``R = config.resolution``.
         """
         cfg = self.config
-        fused, weights, samples = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
+        fused, weights, samples, levels = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
         extras = []
         hull = used = containment = None
         if cfg.hull_input:
@@ -303,6 +318,9 @@ class LSMFusionNet(nn.Module):
                         used = containment >= cfg.prior_gate
                         channel = torch.where(used.view(-1, 1, 1, 1), channel, torch.zeros_like(channel))
                 extras.append(channel.unsqueeze(1))
+        if cfg.hull_input and levels is not None:
+            b, v = images.shape[:2]
+            extras.append(2.0 * levels.reshape(b, v, *levels.shape[1:]).prod(dim=1) - 1.0)  # (B, L, R, R, R)
         if extras:
             extra = torch.cat([e if e.ndim == 5 else e.unsqueeze(1) for e in extras], dim=1).to(fused.dtype)
             logits = self.unet3d(torch.cat([fused, extra], dim=1)) + 10.0 * self.grid_skip(extra)[:, 0]
@@ -345,11 +363,12 @@ class LSMFusionNet(nn.Module):
             ``(fused, weights)``: ``(B, grid_channels, R, R, R)`` and ``(B, V, 1, R, R, R)``
             or ``None`` (see :class:`LSMOutput`).
         """
-        fused, weights, _ = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
+        fused, weights, _, _ = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
         return fused, weights
 
     def _fuse(self, images, K, R, t, image_size, grid_translate, grid_scale, masks):
-        """:meth:`fused_grid` and the per-view silhouette samples ``(B·V, R, R, R)`` (``None`` without masks)."""
+        """:meth:`fused_grid`, the per-view silhouette samples ``(B·V, R, R, R)`` and those of
+        ``hull_levels`` ``(B·V, L, R, R, R)`` (``None`` without masks / levels)."""
         cfg = self.config
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
@@ -373,18 +392,25 @@ class LSMFusionNet(nn.Module):
         grids = unproject_features(
             features, Kf, Rf, tf, sizef, centers, depth_channel=cfg.depth_channel, validity_channel=cfg.validity_channel
         )  # (B·V, C + extras, R, R, R)
-        samples = None
+        samples = levels = None
         if cfg.needs_masks:
             res = cfg.resolution
-            flat = masks.flatten(0, 1).float()
-            if cfg.hull_footprint:
-                flat = dilate_to_footprint(flat, Kf, Rf, tf, sizef, *grid_center_and_voxel(centers, v))
-            samples = silhouette_samples(flat, Kf, Rf, tf, sizef, centers.reshape(b, -1, 3))
-            samples = samples.reshape(b * v, res, res, res)
+            plain = masks.flatten(0, 1).float()
+            footprint = grid_center_and_voxel(centers, v)
+            points = centers.reshape(b, -1, 3)
+
+            def sample(fraction: float) -> Tensor:
+                flat = dilate_to_footprint(plain, Kf, Rf, tf, sizef, *footprint, fraction=fraction) if fraction > 0 else plain
+                return silhouette_samples(flat, Kf, Rf, tf, sizef, points).reshape(b * v, res, res, res)
+
+            samples = sample(0.5 if cfg.hull_footprint else 0.0)
+            if cfg.hull_levels:
+                levels = torch.stack([sample(f) for f in cfg.hull_levels], dim=1)
             if cfg.silhouette_input:
-                grids = torch.cat([grids, samples.unsqueeze(1).to(grids.dtype)], dim=1)
+                per_view = [samples.unsqueeze(1)] + ([levels] if levels is not None else [])
+                grids = torch.cat([grids] + [x.to(grids.dtype) for x in per_view], dim=1)
         fused, weights = self.fuse(self.view_block(grids), v)
-        return fused, weights, samples
+        return fused, weights, samples, levels
 
 
 def build_lsm(**kwargs) -> LSMFusionNet:

@@ -312,3 +312,51 @@ def test_prior_blend_averages_the_output_with_the_prior_where_it_is_used():
     torch.testing.assert_close(torch.sigmoid(out.logits), out.volume, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(out.volume[1], plain.volume[1])  # gated out: the network's own output
     torch.testing.assert_close(none.volume, model(*args, masks=b["masks"]).volume)  # no prior: nothing to blend
+
+
+def test_hull_levels_start_as_the_model_without_them_and_get_gradients():
+    """hull_levels add per-view and hull channels after every other one: a model trained without them loads
+    with them at zero and computes what it did, and each new channel gets a gradient."""
+    torch.manual_seed(0)
+    base = dict(SMALL, silhouette_input=True, hull_input=True, prior_input=True, hull_footprint=True)
+    old = LSMFusionNet(LSMConfig(**base)).eval()
+    torch.nn.init.normal_(old.grid_skip.weight)  # a trained skip: the old channels must keep their weights
+    new = LSMFusionNet(LSMConfig(**base, hull_levels=(0.0, 0.25)))
+    assert new.config.unprojected_channels == old.config.unprojected_channels + 2
+    assert new.config.grid_extras == old.config.grid_extras + 2
+    own = new.state_dict()
+    state = {k: v if own[k].shape == v.shape else _expand_input_channels(v, own[k]) for k, v in old.state_dict().items()}
+    assert sum(own[k].shape != v.shape for k, v in old.state_dict().items()) == 3  # view block, 3D U-Net input, skip
+    new.load_state_dict(state)
+    new.eval()
+    b = _batch()
+    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    prior = torch.rand(2, 32, 32, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(new(*args, masks=b["masks"], prior=prior).logits, old(*args, masks=b["masks"], prior=prior).logits, atol=1e-5, rtol=1e-5)
+    new.train()
+    out = CalibratedRoute().forward(new, b, views=3, with_loss=True)
+    out.loss.backward()
+    assert float(new.grid_skip.weight.grad[0, -2:].abs().min()) > 0
+    assert float(new.view_block[0][0].weight.grad[:, -2:].abs().max()) > 0
+
+
+def test_hull_levels_sample_between_the_centre_and_the_touching_hull():
+    """Growing the silhouettes by a quarter footprint carves a hull between centre carving and footprint carving."""
+    from calib.hull import dilate_to_footprint, grid_center_and_voxel
+
+    b = _batch(b=1, v=4, size=224)  # a voxel's footprint is ~6 pixels here
+    masks = torch.zeros(4, 1, 224, 224)
+    masks[..., 80:140, 100:124] = 1
+    centers = grid_centers(b["grid_translate"], b["grid_scale"], 32)
+    args = (b["K"][0], b["R"][0], b["t"][0], b["image_size"][0], *grid_center_and_voxel(centers, 4))
+    areas = [float(dilate_to_footprint(masks, *args, fraction=f).sum()) if f else float(masks.sum()) for f in (0.0, 0.25, 0.5)]
+    assert areas[0] < areas[1] < areas[2]
+    torch.testing.assert_close(dilate_to_footprint(masks, *args), dilate_to_footprint(masks, *args, fraction=0.5))
+    with pytest.raises(ValueError, match="fraction"):
+        dilate_to_footprint(masks, *args, fraction=-0.1)
+    with pytest.raises(ValueError, match="hull_levels"):
+        LSMConfig(**SMALL, hull_levels=(0.25,))
+    with pytest.raises(ValueError, match="hull_levels"):
+        LSMConfig(**SMALL, hull_input=True, hull_levels=(1.5,))
+    assert LSMConfig.from_dict(LSMConfig(**SMALL, hull_input=True, hull_levels=(0, 0.25)).to_dict()).hull_levels == (0.0, 0.25)

@@ -26,6 +26,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--silhouette-input", action="store_true", help="calibrated route: the views' silhouettes as input (a 4th image channel and an unprojected channel per view)")
     p.add_argument("--hull-input", action="store_true", help="calibrated route: the soft visual hull of the silhouettes as 3D U-Net input and logit skip")
     p.add_argument("--hull-footprint", action="store_true", help="calibrated route with --hull-input/--silhouette-input: a voxel is inside a silhouette when its projection touches it (not only its centre)")
+    p.add_argument(
+        "--hull-levels", type=float, nargs="*", default=[], metavar="F",
+        help="calibrated route with --hull-input/--silhouette-input: also sample the silhouettes grown by these fractions of a voxel's footprint "
+        "(0: as they are; e.g. 0 0.25), as more per-view and hull channels",
+    )
     p.add_argument("--prior-input", action="store_true", help="calibrated route: the uncalibrated reconstruction (Pix2Vox++) as a grid input, dropped at random in training")
     p.add_argument("--prior-model", default="bundled", help="calibrated route with --prior-input: the uncalibrated checkpoint that makes the prior (default: the bundled Pix2Vox++/F)")
     p.add_argument("--prior-dropout", type=float, default=0.3, help="calibrated route with --prior-input: fraction of training samples that get no prior (default: %(default)s)")
@@ -95,6 +100,7 @@ def config_from_args(args: argparse.Namespace):
             hull_input=args.hull_input,
             prior_input=args.prior_input,
             hull_footprint=args.hull_footprint,
+            hull_levels=tuple(args.hull_levels),
         ).to_dict()
     if args.max_views < 1 or args.batch_size < 1:
         raise P2VError("--max-views and --batch-size must be at least 1")
