@@ -122,6 +122,11 @@ def load_checkpoint(stem: str | os.PathLike, map_location: str | torch.device = 
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise P2VError(f"checkpoint does not fit its model config (missing {len(missing)} keys e.g. {missing[:2]}, unexpected {len(unexpected)} e.g. {unexpected[:2]})", _paths(stem)[0])
+    int8 = meta.get("int8_encoder")
+    if int8 and hasattr(model, "encoder"):
+        # Activation ranges measured on these weights (scripts/calibrate_int8.py): the int8
+        # encoder of the fast path is built from them without a calibration pass.
+        model.encoder.int8_scales = {k: list(v) for k, v in int8["scales"].items()}
     return model.to(map_location).eval(), meta
 
 

@@ -17,10 +17,12 @@ through :func:`choices` and :func:`use_bf16`:
   the output channels of its convolutions to a multiple of this (oneDNN's AVX2 kernels work
   on blocks of 8 channels: a 9 -> 16 convolution costs less than a 9 -> 10 one); 1: no padding;
 * ``compile_inference``: whether ``torch.compile`` pays for one reconstruction (it does not
-  anywhere measured: tens of seconds of compilation per view count).
+  anywhere measured: tens of seconds of compilation per view count);
+* ``int8_encoder_inference``: Pix2Vox++'s image encoder in int8 (:mod:`p2v.models.quantized`,
+  fbgemm), where neither bf16 nor more fp32 FLOPs are to be had.
 
-Overrides: ``precision`` arguments (``"auto"``, ``"fp32"``, ``"bf16"``, the commands'
-``--precision``) and, process-wide, :func:`set_precision` or the environment variable
+Overrides: ``precision`` arguments (``"auto"``, ``"fp32"``, ``"bf16"``, ``"int8"`` (inference:
+the int8 encoder, fp32 elsewhere), the commands' ``--precision``) and, process-wide, :func:`set_precision` or the environment variable
 ``P2V_PRECISION``; ``P2V_CPU_KIND`` names the kind to use instead of the detected one (to
 reproduce another kind's choices). oneDNN's ``ONEDNN_MAX_CPU_ISA`` caps the kind (an AMX CPU
 limited to AVX2 instructions gets the AVX2 row). Forcing bf16 where the table says it does
@@ -39,7 +41,7 @@ from typing import Any
 
 import torch
 
-PRECISIONS = ("auto", "fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16", "int8")
 KINDS = ("amx", "avx512_bf16", "avx512", "avx2", "default")
 
 
@@ -58,6 +60,7 @@ class CpuChoices:
     compile_inference: bool
     measured: str
     bf16_slowdown: float | None = None  # bf16 time / fp32 time where bf16 does not pay (measured)
+    int8_encoder_inference: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -80,7 +83,11 @@ CHOICES: dict[str, CpuChoices] = {
     # training stage 1 batch 8: 1411 ms channels-last, 1382 with NCHW 2-D convolutions (within
     # the noise), stage 2 on the cache: 2913 vs 2918 ms: channels-last kept; the padded fusion
     # 11-15 % faster than the unpadded one.
-    "avx2": CpuChoices("avx2", False, False, True, True, True, True, 8, False, "measured (AMD EPYC, AVX2, 2 cores)", bf16_slowdown=17.0),
+    # int8 encoder (fbgemm): 1.6x the fp32 encoder (2 cores: 15.9 -> 10.0 ms at 1 view, 122 -> 75
+    # ms at 8), IoU@0.3 unchanged within 0.0005 (39 objects, 1 and 4 views).
+    "avx2": CpuChoices(
+        "avx2", False, False, True, True, True, True, 8, False, "measured (AMD EPYC, AVX2, 2 cores)", bf16_slowdown=17.0, int8_encoder_inference=True
+    ),
     # Anything else (no AVX2, other architectures): fp32, the layouts the code always used.
     "default": CpuChoices("default", False, False, True, True, True, True, 1, False, "not measured: fp32, channels-last"),
 }
@@ -180,10 +187,36 @@ def use_bf16(device: str | torch.device, precision: str | bool | None = "auto", 
     pays = row.bf16_training if training else row.bf16_inference
     if want == "auto":
         return pays
-    if want == "fp32":
+    if want in ("fp32", "int8"):
         return False
     if not pays:
         _warn_slow_bf16(row)
+    return True
+
+
+def use_int8(device: str | torch.device, precision: str | bool | None = "auto") -> bool:
+    """Whether inference runs Pix2Vox++'s image encoder in int8 on ``device`` (CPU only).
+
+    ``"auto"``: the table's ``int8_encoder_inference``; ``"int8"``: forced; ``"fp32"``/``"bf16"``:
+    no. False wherever this PyTorch has no quantized CPU kernels.
+    """
+    if device is not None and torch.device(device).type != "cpu":
+        return False
+    want = requested_precision(precision)
+    if want == "auto":
+        want = "int8" if choices(device).int8_encoder_inference else "fp32"
+    return want == "int8" and int8_available()
+
+
+@lru_cache(maxsize=1)
+def int8_available() -> bool:
+    """Whether quantized convolutions run here (fbgemm's ``x86`` engine, and PyTorch's eager quantization)."""
+    if "x86" not in torch.backends.quantized.supported_engines:
+        return False
+    try:
+        import p2v.models.quantized  # noqa: F401  (torch.ao.quantization, deprecated upstream)
+    except ImportError:
+        return False
     return True
 
 
@@ -242,6 +275,8 @@ __all__ = [
     "describe",
     "detected_kind",
     "requested_precision",
+    "int8_available",
     "set_precision",
     "use_bf16",
+    "use_int8",
 ]

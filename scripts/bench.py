@@ -145,8 +145,8 @@ def agreement(a: Tensor, b: Tensor, threshold: float = 0.3) -> dict[str, float]:
 def prepare_fast(model: nn.Module, use_bf16: bool, device: torch.device, **overrides: Any) -> nn.Module:
     """The fast path as the commands build it (this CPU's layouts and fusion form, :mod:`p2v.cpu`), on a copy;
     ``overrides``: arguments of :func:`~p2v.models.inference.prepare_for_inference` to change."""
-    from p2v.cpu import choices
-    from p2v.models.inference import prepare_for_inference
+    from p2v.cpu import choices, use_int8
+    from p2v.models.inference import prepare_for_inference, use_int8_encoder
 
     row = choices(device)
     kw: dict[str, Any] = {
@@ -154,8 +154,12 @@ def prepare_fast(model: nn.Module, use_bf16: bool, device: torch.device, **overr
         "channels_last": (row.channels_last_2d_inference, row.channels_last_3d_inference),
         "fusion_channel_block": row.fusion_channel_block,
     }
+    int8 = overrides.pop("int8", use_int8(device) and not use_bf16)
     kw.update(overrides)
-    return prepare_for_inference(copy.deepcopy(model), **kw)
+    fast = prepare_for_inference(copy.deepcopy(model), **kw)
+    if int8:
+        use_int8_encoder(fast, model)
+    return fast
 
 
 def bench_row(
@@ -252,10 +256,11 @@ def ablation(views: list[int], repeats: int, use_bf16: bool, device: torch.devic
     Per view count, interleaved: the parts of the fast path (encoder, decoder, fusion on the
     decoder's outputs) and the whole fast path as the commands build it (``fast``) and with
     one choice changed: the fusion's channel padding, channels-last of the 2-D or of the
-    3-D convolutions, bf16 (1 view only: where it does not pay it is slow).
+    3-D convolutions, the int8 encoder, bf16 (1 view only: where it does not pay it is slow).
     """
     from p2v.cpu import choices
     from p2v.models import build_model
+    from p2v.models.inference import PREPARED
 
     row = choices(device)
     model = build_model("F", 32).eval().to(device)
@@ -266,6 +271,8 @@ def ablation(views: list[int], repeats: int, use_bf16: bool, device: torch.devic
     )
     variants[f"channels_last_2d_{not cl[0]}"] = prepare_fast(model, use_bf16, device, channels_last=(not cl[0], cl[1]))
     variants[f"channels_last_3d_{not cl[1]}"] = prepare_fast(model, use_bf16, device, channels_last=(cl[0], not cl[1]))
+    int8 = bool(getattr(variants["fast"], PREPARED, {}).get("int8_encoder"))
+    variants[f"int8_encoder_{not int8}"] = prepare_fast(model, use_bf16, device, int8=not int8)
     bf16_variant = prepare_fast(model, not use_bf16, device)
     fast = variants["fast"]
     out: dict[str, Any] = {"choices": row.to_dict()}

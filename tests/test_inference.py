@@ -230,11 +230,21 @@ def test_inference_model_applies_the_cpu_row(f32_model, monkeypatch, kind):
     the unpadded fusion and bf16 weights on AMX (built only, not run: bf16 is slow on AVX2)."""
     monkeypatch.delenv("P2V_PRECISION", raising=False)
     monkeypatch.setenv("P2V_CPU_KIND", kind)
+    from p2v.cpu import int8_available
+    from p2v.models.quantized import Int8Encoder
+
     fast = inference_model(f32_model, "cpu")
     assert fast.fusion.channel_block == (8 if kind == "avx2" else 1)
     assert fast.p2v_inference["bf16"] is (kind == "amx")
-    assert fast.encoder.layer1[0].weight.is_contiguous(memory_format=torch.channels_last)
+    int8 = kind == "avx2" and int8_available()  # AVX2: the int8 encoder (p2v.models.quantized)
+    assert isinstance(fast.encoder, Int8Encoder) is int8
+    if not int8:
+        assert fast.encoder.layer1[0].weight.is_contiguous(memory_format=torch.channels_last)
     if kind == "avx2":
         x = torch.randn(1, 2, 3, 224, 224)
         with torch.inference_mode():
-            assert torch.allclose(fast(x).volume, f32_model(x).volume, atol=1e-5)
+            out, ref = fast(x).volume, f32_model(x).volume
+        assert float((out - ref).abs().max()) < (0.15 if int8 else 1e-5)
+        exact = inference_model(f32_model, "cpu", "fp32")  # --precision fp32: the float encoder, exact
+        with torch.inference_mode():
+            assert torch.allclose(exact(x).volume, ref, atol=1e-5)

@@ -122,6 +122,9 @@ class Encoder(nn.Module):
 
     (N, 3, 224, 224) -> (N, channels[-1], 7, 7); F: 64×7², A: 256×7².
 
+    ``int8_scales`` (set by :func:`p2v.checkpoint.load_checkpoint` where the checkpoint has
+    them, else absent): the activation ranges of its int8 form (:mod:`p2v.models.quantized`).
+
     Args:
         backbone: ``"resnet18"`` or ``"resnet50"``.
         channels: output channels of the three conv blocks (F: 128, 64, 64; A: 512, 256, 256).

@@ -30,6 +30,8 @@ Nothing here changes what a trained network computes beyond rounding; it changes
 * :func:`pool_before_relu` swaps every ReLU that is directly followed by a max pooling (the
   ResNet stem, the encoder's pooled blocks): ``maxpool(relu(x)) == relu(maxpool(x))``
   exactly, and the ReLU then touches a quarter of the values.
+* :func:`inference_model` also puts Pix2Vox++'s image encoder in int8 where that pays
+  (:mod:`p2v.models.quantized`; ``p2v.cpu``'s ``int8_encoder_inference``);
 * :func:`prepare_for_inference` does all of it plus channels-last, in place;
   :func:`inference_model` makes such a copy with this CPU's choices (:mod:`p2v.cpu`: which
   convolution families go channels-last, the fusion's form, bf16 only where it pays; the
@@ -54,7 +56,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from p2v.cpu import choices, use_bf16
+from p2v.cpu import choices, use_bf16, use_int8
 from p2v.models.decoder import Decoder
 from p2v.models.fusion import MultiScaleContextFusion, _check, _ScoredFusion
 
@@ -492,7 +494,8 @@ def inference_model(
     A prepared copy (:func:`prepare_for_inference` with this CPU's choices of :mod:`p2v.cpu`:
     layouts, fusion form, and bf16 where it pays); the original stays as it was. ``bf16``:
     True or ``"auto"`` (bf16 where the table says it pays, or as ``P2V_PRECISION`` forces),
-    False or ``"fp32"``, ``"bf16"`` (forced, with a warning where it is slower). A model that
+    False or ``"fp32"``, ``"bf16"`` (forced, with a warning where it is slower), ``"int8"``
+    (Pix2Vox++'s encoder in int8 also where the table does not choose it). A model that
     is already prepared is moved to ``device`` and returned as it is. ``fast=False``:
     ``model`` itself in eval mode on ``device``, unchanged (float32). Run the result under
     :func:`inference_autocast`.
@@ -504,14 +507,39 @@ def inference_model(
         return model.eval().to(device)
     was_training = model.training
     fast = copy.deepcopy(model.eval()).to(device)
-    model.train(was_training)
     row = choices(device)
-    return prepare_for_inference(
+    prepare_for_inference(
         fast,
         bf16=use_bf16(device, bf16),
         channels_last=(row.channels_last_2d_inference, row.channels_last_3d_inference),
         fusion_channel_block=row.fusion_channel_block,
     )
+    if use_int8(device, bf16):
+        use_int8_encoder(fast, model)
+    model.train(was_training)
+    return fast
+
+
+def has_int8_form(model: nn.Module) -> bool:
+    """Whether ``model`` has an image encoder that :mod:`p2v.models.quantized` can put in int8 (Pix2Vox++'s)."""
+    from p2v.models.encoder import Encoder
+
+    return isinstance(getattr(model, "encoder", None), Encoder)
+
+
+def use_int8_encoder(fast: nn.Module, model: nn.Module) -> bool:
+    """Replace the image encoder of ``fast`` (a prepared copy of ``model``) by the int8 form of ``model``'s
+    (:func:`p2v.models.quantized.int8_encoder`, from the unprepared encoder: its BatchNorm is
+    folded there); False, and nothing changed, where ``model`` has no int8 form."""
+    if not has_int8_form(model):
+        return False
+    from p2v.models.quantized import int8_encoder
+
+    was_training = model.encoder.training
+    fast.encoder = int8_encoder(model.encoder.eval())
+    model.encoder.train(was_training)
+    getattr(fast, PREPARED)["int8_encoder"] = True
+    return True
 
 
 def inference_autocast(model: nn.Module, device: str | torch.device = "cpu"):
@@ -612,6 +640,8 @@ __all__ = [
     "to_channels_last",
     "use_channels_last_context",
     "use_fast_fusion",
+    "has_int8_form",
     "use_gemm_conv_transpose",
+    "use_int8_encoder",
     "use_mkldnn_conv3d",
 ]

@@ -1,0 +1,192 @@
+"""Int8 image encoder: Pix2Vox++'s encoder in 8-bit integers, for CPUs where int8 pays and bf16 does not.
+
+On an AVX2 CPU without AVX-512/AMX, bf16 is emulated (6× slower than fp32 in inference) and
+the fp32 fast path is bound by the encoder's FLOPs (docs/performance.md). fbgemm's int8
+convolutions run there at 1.6× the speed of oneDNN's fp32 ones on the same encoder (2 cores:
+15.9 → 10.0 ms per image at 1 view, 122 → 75 ms at 8), and the reconstructions do not move:
+IoU@0.3 0.6441 / 0.6809 in fp32 against 0.6443 / 0.6805 in int8 at 1 / 4 views (39 objects of
+the 13 categories, a data-set seed no model saw). :data:`p2v.cpu.CHOICES` says where it is
+used (``int8_encoder_inference``); ``--precision fp32`` turns it off.
+
+What is quantized: every convolution of :class:`p2v.models.encoder.Encoder` (the truncated
+ResNet-18/50 and the three conv blocks), with its BatchNorm folded in and its ReLU fused:
+weights per output channel (symmetric int8), activations per tensor (unsigned, 7 bits: the
+range fbgemm's AVX2 kernels accumulate without overflow), residual additions as int8
+``add_relu``; max pooling works on the int8 values as they are. The input is quantized once
+and the 7×7 feature map dequantized at the end, so the decoder and everything after it run as
+before.
+
+Static quantization needs each activation's range. :func:`calibrate` measures them on images
+(HistogramObserver: the range that minimises the quantization error, not the raw min/max)
+and returns them as ``{name: [scale, zero_point]}``; a checkpoint stores them under
+``"int8_encoder"`` (``scripts/calibrate_int8.py``), :func:`p2v.checkpoint.load_checkpoint`
+hands them to the encoder (``Encoder.int8_scales``) and :func:`int8_encoder` builds from them
+with no calibration pass. A checkpoint without them is calibrated on the bundled example's
+views (:func:`example_images`) the first time.
+
+Eager-mode quantization (``torch.ao.quantization.prepare`` / ``convert``) on an explicit
+quantizable copy: FX graph mode would trace the model through ``torch._dynamo``, whose import
+alone costs more than a second per command.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import warnings
+from collections import OrderedDict
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+from torch.ao.nn import intrinsic as nni
+from torch.ao.nn.quantized import FloatFunctional
+from torch.ao.quantization import DeQuantStub, QConfig, QuantStub, convert, prepare
+from torch.ao.quantization.observer import HistogramObserver, MinMaxObserver, PerChannelMinMaxObserver
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+from p2v.models.resnet import BasicBlock, Bottleneck
+
+ENGINE = "x86"  # fbgemm for convolutions (the only engine with per-channel int8 conv on x86), onednn-free
+CALIBRATION_ROOT = Path(__file__).resolve().parents[1] / "examples" / "sample"
+
+
+def _weight_observer():
+    return PerChannelMinMaxObserver.with_args(dtype=torch.qint8, qscheme=torch.per_channel_symmetric)
+
+
+# Activations: quint8 in [0, 127] (7 bits), what fbgemm needs on CPUs without VNNI.
+_ACTIVATION = dict(dtype=torch.quint8, quant_min=0, quant_max=127)
+CALIBRATION_QCONFIG = QConfig(activation=HistogramObserver.with_args(**_ACTIVATION), weight=_weight_observer())
+PLACEHOLDER_QCONFIG = QConfig(activation=MinMaxObserver.with_args(**_ACTIVATION), weight=_weight_observer())
+
+
+@contextlib.contextmanager
+def _quiet():
+    """PyTorch warns that quantized tensors and ``torch.ao.quantization`` are deprecated (pytorch#184982,
+    in favour of torchao); :func:`p2v.cpu.int8_available` falls back to fp32 where they are gone."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*quantized tensor creation functions.*")
+        warnings.filterwarnings("ignore", message=".*torch.ao.quantization is deprecated.*")
+        yield
+
+
+def _conv(conv: nn.Conv2d, bn: nn.Module, relu: bool) -> nn.Module:
+    """The convolution with ``bn`` folded in, fused with a ReLU if ``relu`` (eval mode)."""
+    folded = fuse_conv_bn_eval(conv, bn) if isinstance(bn, nn.BatchNorm2d) else conv
+    return nni.ConvReLU2d(folded, nn.ReLU()) if relu else folded
+
+
+class _Residual(nn.Module):
+    """A ResNet block as convolutions (BN folded, ReLUs fused) and a quantizable ``add_relu``."""
+
+    def __init__(self, block: nn.Module):
+        super().__init__()
+        if isinstance(block, BasicBlock):
+            convs = [_conv(block.conv1, block.bn1, True), _conv(block.conv2, block.bn2, False)]
+        elif isinstance(block, Bottleneck):
+            convs = [_conv(block.conv1, block.bn1, True), _conv(block.conv2, block.bn2, True), _conv(block.conv3, block.bn3, False)]
+        else:
+            raise TypeError(f"no int8 form for {type(block).__name__}")
+        self.body = nn.Sequential(*convs)
+        self.downsample = None if block.downsample is None else _conv(block.downsample[0], block.downsample[1], False)
+        self.skip = FloatFunctional()
+
+    def forward(self, x: Tensor) -> Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        return self.skip.add_relu(self.body(x), identity)
+
+
+def _conv_block(seq: nn.Sequential) -> nn.Sequential:
+    """``conv_bn_relu`` (Conv2d, BN, ReLU, optional MaxPool2d) as one fused convolution (+ the pool)."""
+    layers = [_conv(seq[0], seq[1], True)] + [m for m in list(seq)[3:] if isinstance(m, nn.MaxPool2d)]
+    return nn.Sequential(*layers)
+
+
+def quantizable(encoder: nn.Module) -> nn.Sequential:
+    """A float copy of ``encoder`` (eval) in the form eager quantization takes: fused convolutions,
+    quantizable residual additions, a quant stub in front and a dequant stub behind. Computes
+    what ``encoder`` computes (up to rounding)."""
+    if encoder.training:
+        raise ValueError("quantize an encoder in eval mode (its BatchNorm statistics are folded)")
+    bb = encoder.backbone
+    parts: list[tuple[str, nn.Module]] = [("quant", QuantStub()), ("stem", _conv(bb.conv1, bb.bn1, True)), ("maxpool", bb.maxpool)]
+    for stage in ("layer1", "layer2"):
+        parts += [(f"{stage}_{i}", _Residual(block)) for i, block in enumerate(getattr(bb, stage))]
+    parts += [(name, _conv_block(getattr(encoder, name))) for name in ("layer1", "layer2", "layer3")]
+    parts.append(("dequant", DeQuantStub()))
+    return nn.Sequential(OrderedDict(parts))
+
+
+def _observed(encoder: nn.Module, qconfig: QConfig) -> nn.Sequential:
+    torch.backends.quantized.engine = ENGINE
+    q = quantizable(copy.deepcopy(encoder))
+    q.qconfig = qconfig
+    return prepare(q.eval(), inplace=False)
+
+
+def _quantized_modules(q: nn.Module):
+    for name, m in q.named_modules():
+        if name and hasattr(m, "scale") and hasattr(m, "zero_point"):
+            yield name, m
+
+
+def scales_of(q: nn.Module) -> dict[str, list[float]]:
+    """``{module name: [scale, zero_point]}`` of every quantized output of a converted encoder."""
+    return {name: [float(m.scale), int(m.zero_point)] for name, m in _quantized_modules(q)}
+
+
+@torch.no_grad()
+def calibrate(encoder: nn.Module, images: Tensor) -> dict[str, list[float]]:
+    """Measure the activation ranges of ``encoder`` on ``images`` ``(N, 3, H, W)`` (normalised, as the model takes them)."""
+    with _quiet():
+        obs = _observed(encoder, CALIBRATION_QCONFIG)
+        for chunk in images.float().split(8):
+            obs(chunk)
+        return scales_of(convert(obs, inplace=False))
+
+
+class Int8Encoder(nn.Module):
+    """An int8 :class:`~p2v.models.encoder.Encoder`: float images in, float features out (NCHW, contiguous)."""
+
+    def __init__(self, quantized: nn.Module, out_channels: int):
+        super().__init__()
+        self.quantized = quantized
+        self.out_channels = out_channels
+
+    def forward(self, images: Tensor) -> Tensor:
+        with _quiet():
+            return self.quantized(images.float().contiguous()).contiguous()
+
+
+@torch.no_grad()
+def int8_encoder(encoder: nn.Module, scales: dict[str, list[float]] | None = None, images: Tensor | None = None) -> Int8Encoder:
+    """``encoder`` in int8, from stored ``scales`` (:func:`calibrate`; default ``encoder.int8_scales``),
+    else calibrated on ``images`` (default: :func:`example_images`)."""
+    scales = scales if scales is not None else getattr(encoder, "int8_scales", None)
+    if scales is None:
+        scales = calibrate(encoder, example_images() if images is None else images)
+    with _quiet():
+        obs = _observed(encoder, PLACEHOLDER_QCONFIG)
+        obs(torch.zeros(1, 3, 64, 64))  # every observer needs a value; the scales are replaced below
+        q = convert(obs, inplace=False)
+    found = dict(_quantized_modules(q))
+    if set(found) != set(scales):
+        raise ValueError(f"int8 scales do not fit this encoder (missing {sorted(set(found) - set(scales))[:3]}, unknown {sorted(set(scales) - set(found))[:3]})")
+    for name, m in found.items():
+        scale, zero_point = scales[name]
+        if isinstance(m.scale, Tensor):  # the input's Quantize keeps them as buffers
+            m.scale.fill_(float(scale))
+            m.zero_point.fill_(int(zero_point))
+        else:
+            m.scale, m.zero_point = float(scale), int(zero_point)
+    return Int8Encoder(q.eval(), int(encoder.out_channels))
+
+
+def example_images(views: int = 8) -> Tensor:
+    """``(N, 3, 224, 224)``: the bundled example objects' first ``views`` views, preprocessed as for inference."""
+    from p2v.data.augment import Preprocess
+    from p2v.data.r2n2 import R2N2Dataset
+
+    ds = R2N2Dataset(CALIBRATION_ROOT, split="test", n_views=views, preprocess=Preprocess(train=False), random_views=False)
+    return torch.cat([ds[i]["images"] for i in range(len(ds))])

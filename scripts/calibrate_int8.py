@@ -1,0 +1,72 @@
+"""Measure the int8 encoder's activation ranges of a Pix2Vox++ checkpoint and store them in it.
+
+Static int8 quantization (:mod:`p2v.models.quantized`) needs the range of every activation
+of the image encoder. This measures them once, on the bundled example's views or on
+``--data ROOT[:SPLIT]`` (its first views), and writes them into the checkpoint's JSON under
+``"int8_encoder"`` (the weights file is not touched), so that the fast path builds the int8
+encoder without a calibration pass. It then reports, on the same images, how far the int8
+features are from the float ones.
+
+    python scripts/calibrate_int8.py --checkpoint p2v/weights/pix2voxpp-F-32
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", default=None, help="uncalibrated checkpoint stem (default: the bundled one)")
+    ap.add_argument("--data", default=None, help="ROOT[:SPLIT] whose views calibrate (default: the bundled example objects)")
+    ap.add_argument("--views", type=int, default=8, help="views per object")
+    ap.add_argument("--max-objects", type=int, default=64)
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from p2v.checkpoint import _paths, load_checkpoint, resolve_model
+    from p2v.errors import P2VError
+    from p2v.io import write_json
+    from p2v.models import quantized as Q
+
+    try:
+        stem = resolve_model(args.checkpoint, "uncalibrated")
+        net, meta = load_checkpoint(stem)
+    except P2VError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not hasattr(net, "encoder") or not hasattr(net.encoder, "backbone"):
+        print(f"error: {stem}: not a Pix2Vox++ checkpoint", file=sys.stderr)
+        return 2
+    if args.data:
+        from p2v.data.augment import Preprocess
+        from p2v.data.r2n2 import R2N2Dataset
+
+        root, _, split = args.data.rpartition(":") if ":" in args.data else (args.data, "", "test")
+        ds = R2N2Dataset(root, split=split, n_views=args.views, preprocess=Preprocess(train=False), random_views=False)
+        images = torch.cat([ds[i]["images"] for i in range(min(len(ds), args.max_objects))])
+        source = f"{Path(root).name}:{split}, {len(images)} views"
+    else:
+        images = Q.example_images(args.views)
+        source = f"the bundled example objects, {len(images)} views"
+    torch.manual_seed(0)
+    net.encoder.__dict__.pop("int8_scales", None)  # measure afresh
+    scales = Q.calibrate(net.encoder, images)
+    with torch.no_grad():
+        ref = net.encoder(images)
+        out = Q.int8_encoder(net.encoder, scales)(images)
+    err = float((out - ref).norm() / ref.norm())
+    json_path = _paths(stem)[1]
+    data = json.loads(json_path.read_text())
+    data["int8_encoder"] = {"calibration": source, "relative_error": round(err, 5), "scales": scales}
+    write_json(json_path, data)
+    print(f"{json_path.name}: int8 encoder calibrated on {source}; feature error {100 * err:.2f} % (relative L2)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""The int8 image encoder (p2v.models.quantized): same features up to quantization, chosen per CPU kind, stored scales."""
+
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from p2v.cpu import int8_available, use_int8
+from p2v.models import build_model
+from p2v.models import quantized as Q
+from p2v.models.encoder import Encoder
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(not int8_available(), reason="no quantized CPU kernels in this PyTorch")
+
+
+@pytest.fixture(scope="module")
+def images():
+    return Q.example_images(4)
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    from p2v.checkpoint import load_checkpoint, resolve_model
+
+    return load_checkpoint(resolve_model(None, "uncalibrated"))[0]
+
+
+@pytest.mark.parametrize("variant", ["F", "A"])
+def test_quantizable_form_computes_what_the_encoder_does(variant):
+    """BatchNorm folded, ReLUs fused, residual additions as FloatFunctional: the float form is the encoder (ResNet-18 and -50 blocks)."""
+    torch.manual_seed(0)
+    enc = build_model(variant, 32).encoder.eval()
+    for m in enc.modules():  # non-trivial statistics, so that folding has work to do
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.1, 0.1)
+            m.running_var.uniform_(0.5, 1.5)
+    x = torch.randn(2, 3, 96, 96)
+    with torch.no_grad():
+        torch.testing.assert_close(Q.quantizable(enc)(x), enc(x), atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="eval mode"):
+        Q.quantizable(copy.deepcopy(enc).train())
+
+
+def test_int8_encoder_is_close_and_rebuilds_exactly_from_its_scales(bundled, images):
+    enc = bundled.encoder
+    scales = Q.calibrate(enc, images)
+    assert all(s[0] > 0 and 0 <= s[1] <= 127 for s in scales.values())
+    with torch.no_grad():
+        ref = enc(images)
+        a = Q.int8_encoder(enc, scales)(images)
+        b = Q.int8_encoder(enc, json.loads(json.dumps(scales)))(images)  # stored as JSON and read back
+    assert a.shape == ref.shape and a.dtype == torch.float32 and a.is_contiguous()
+    assert float((a - ref).norm() / ref.norm()) < 0.05
+    assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="do not fit"):
+        Q.int8_encoder(enc, {k: v for k, v in list(scales.items())[1:]})
+
+
+def test_bundled_checkpoint_carries_its_scales_and_the_fast_path_uses_them(bundled, monkeypatch):
+    """The bundled Pix2Vox++/F stores its int8 ranges; with int8 forced the reconstruction stays within
+    quantization noise of fp32 (same occupancy at 0.3 for almost every voxel)."""
+    from p2v.models.inference import inference_model
+
+    assert isinstance(bundled.encoder, Encoder) and len(bundled.encoder.int8_scales) == 18
+    monkeypatch.setenv("P2V_PRECISION", "int8")
+    fast = inference_model(bundled, "cpu")
+    assert isinstance(fast.encoder, Q.Int8Encoder) and fast.p2v_inference["int8_encoder"]
+    monkeypatch.setenv("P2V_PRECISION", "fp32")
+    exact = inference_model(bundled, "cpu")
+    assert isinstance(exact.encoder, Encoder)
+    x = Q.example_images(2).reshape(3, 2, 3, 224, 224)  # three objects, two views each
+    with torch.inference_mode():
+        p, q = fast(x).volume, exact(x).volume
+    assert float((p - q).abs().max()) < 0.15
+    assert float(((p >= 0.3) == (q >= 0.3)).float().mean()) > 0.995
+
+
+def test_int8_is_chosen_per_cpu_kind_and_by_precision(monkeypatch):
+    monkeypatch.delenv("P2V_PRECISION", raising=False)
+    monkeypatch.setenv("P2V_CPU_KIND", "avx2")
+    assert use_int8("cpu") and not use_int8("cpu", "fp32") and not use_int8("cpu", False)
+    monkeypatch.setenv("P2V_CPU_KIND", "amx")
+    assert not use_int8("cpu") and use_int8("cpu", "int8")
+    assert not use_int8("cuda", "int8")
+    monkeypatch.setenv("P2V_PRECISION", "int8")
+    assert use_int8("cpu")
+
+
+def test_lsm_has_no_int8_form_and_stays_float(monkeypatch):
+    from lsm_fusion import LSMConfig, LSMFusionNet
+    from p2v.models.inference import has_int8_form, inference_model
+
+    net = LSMFusionNet(LSMConfig(encoder="resnet", feature_channels=8, grid_channels=8, unet3d_channels=(8, 16), image_size=64)).eval()
+    monkeypatch.setenv("P2V_PRECISION", "int8")
+    assert not has_int8_form(net)
+    assert not inference_model(net, "cpu").p2v_inference.get("int8_encoder")
+
+
+def test_calibrate_script_writes_the_scales_into_the_checkpoint(tmp_path):
+    stem = tmp_path / "pix2voxpp-F-32"
+    for suffix in (".json", ".safetensors"):
+        shutil.copy(ROOT / "p2v" / "weights" / f"pix2voxpp-F-32{suffix}", stem.with_suffix(suffix))
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    del meta["int8_encoder"]
+    stem.with_suffix(".json").write_text(json.dumps(meta))
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "calibrate_int8.py"), "--checkpoint", str(stem), "--views", "2"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    stored = json.loads(stem.with_suffix(".json").read_text())["int8_encoder"]
+    assert len(stored["scales"]) == 18 and stored["relative_error"] < 0.05 and "6 views" in stored["calibration"]
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "calibrate_int8.py"), "--checkpoint", str(tmp_path / "missing")], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.startswith("error:") and "Traceback" not in bad.stderr
