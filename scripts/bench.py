@@ -312,6 +312,11 @@ def ablation(views: list[int], repeats: int, use_bf16: bool, device: torch.devic
 # ----------------------------------------------------------------------------- accuracy guard
 
 
+def _name(stem: Path, given: str | None) -> str:
+    """What the JSON says of a checkpoint: "bundled NAME" or the checkpoint's own name (no machine paths)."""
+    return f"bundled {Path(stem).name}" if given is None else Path(stem).name
+
+
 def accuracy_guard(
     data: str,
     model_stem: str | None,
@@ -336,7 +341,7 @@ def accuracy_guard(
     fast = prepare_fast(model, use_bf16, device)
     compiled = compile_for_inference(fast, compile_mode) if do_compile else None
     res = model.config.resolution
-    out: dict[str, Any] = {"model": str(stem), "model_config": meta.get("model_config"), "split": "test", "threshold": 0.3}
+    out: dict[str, Any] = {"model": _name(stem, model_stem), "model_config": meta.get("model_config"), "split": "test", "threshold": 0.3}
     for v in views:
         ds = R2N2Dataset(data, split="test", n_views=v, resolution=res, preprocess=Preprocess(train=False), random_views=False)
         n = len(ds) if limit is None else min(limit, len(ds))
@@ -386,7 +391,7 @@ def eval_guard(data: str, route_name: str, model_stem: str | None, views: list[i
     if limit is not None:
         ds = Subset(ds, range(min(limit, len(ds))))
     route = get_route(meta["route"])
-    out: dict[str, Any] = {"model": str(stem), "route": route.name, "samples": len(ds), "threshold": 0.3}
+    out: dict[str, Any] = {"model": _name(stem, model_stem), "route": route.name, "samples": len(ds), "threshold": 0.3}
     summaries = {}
     for name, fast in (("fp32", False), ("fast", True)):
         cfg = EvalConfig(view_counts=tuple(views), fscore=False, workers=1, fast=fast, bf16=fast)
