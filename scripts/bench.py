@@ -383,15 +383,15 @@ def eval_guard(data: str, route_name: str, model_stem: str | None, views: list[i
     from p2v.data.augment import Preprocess
     from p2v.data.r2n2 import R2N2Dataset
     from p2v.evaluate import EvalConfig, evaluate
-    from p2v.routes import get_route
+    from p2v.routes import route_for_model
 
     stem = resolve_model(model_stem, route_name)
     model, meta = load_checkpoint(stem)
     ds = R2N2Dataset(data, split="test", n_views=max(views), resolution=meta["model_config"]["resolution"], preprocess=Preprocess(train=False), random_views=False)
     if limit is not None:
         ds = Subset(ds, range(min(limit, len(ds))))
-    route = get_route(meta["route"])
-    out: dict[str, Any] = {"model": _name(stem, model_stem), "route": route.name, "samples": len(ds), "threshold": 0.3}
+    route = route_for_model(model, meta["route"])  # as p2v eval: with the uncalibrated prior where the model takes one
+    out: dict[str, Any] = {"model": _name(stem, model_stem), "route": meta["route"], "samples": len(ds), "threshold": 0.3}
     summaries = {}
     for name, fast in (("fp32", False), ("fast", True)):
         cfg = EvalConfig(view_counts=tuple(views), fscore=False, workers=1, fast=fast, bf16=fast)
@@ -400,7 +400,7 @@ def eval_guard(data: str, route_name: str, model_stem: str | None, views: list[i
     for v in views:
         a, b = (summaries[k]["results"][str(v)]["mean_over_samples"]["iou@0.3"] for k in ("fp32", "fast"))
         out[str(v)] = {"iou_fp32": a, "iou_fast": b, "iou_diff_fast": b - a, "within_0.002": abs(b - a) <= 0.002}
-        print(f"eval guard {route.name} {v} views ({len(ds)} samples): fp32 {a:.4f}  fast {b:.4f}  diff {b - a:+.5f}", flush=True)
+        print(f"eval guard {meta['route']} {v} views ({len(ds)} samples): fp32 {a:.4f}  fast {b:.4f}  diff {b - a:+.5f}", flush=True)
     out["speedup_eval"] = out["seconds_per_sample_fp32"] / out["seconds_per_sample_fast"]
     return out
 
