@@ -98,6 +98,16 @@ class LSMConfig:
             network's output as it is. An inference choice, as the gate (chosen on validation
             data by ``scripts/bench_prior_gate.py``): where the silhouettes say little (one or two
             views) the two reconstructions' errors differ, and their average beats either.
+        hull_blend: with masks: per view count, the weight ``w`` of the visual hull carved at
+            ``hull_blend_level`` in an average with the output, ``(1 − w)·output + w·hull``, for
+            the samples whose output was not averaged with the prior (no prior, prior gated out or
+            below ``prior_blend_containment``): objects unlike the categories Pix2Vox++ learnt,
+            where the silhouettes of many views are better evidence than what the network
+            learnt. ``()`` (the default): none. An inference choice, chosen on validation data
+            with the gate by ``scripts/bench_prior_gate.py``.
+        hull_blend_level: the fraction of a voxel's image footprint the silhouettes are grown by
+            for that hull (0.25: between centre carving, which loses thin parts, and the touching
+            hull, which is fat by half a voxel all round).
         prior_blend_containment: ... only for samples whose prior has at least this
             containment (the fraction of its mass inside the visual hull; needs ``hull_input``):
             a prior that fits the silhouettes well is one of an object like those Pix2Vox++
@@ -122,6 +132,8 @@ class LSMConfig:
     prior_gate: float = 0.0
     prior_blend: tuple[float, ...] = ()
     prior_blend_containment: float = 0.0
+    hull_blend: tuple[float, ...] = ()
+    hull_blend_level: float = 0.25
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -152,10 +164,21 @@ class LSMConfig:
             raise ValueError(f"prior_blend_containment must be in [0, 1], got {self.prior_blend_containment}")
         if self.prior_blend_containment > 0 and not self.hull_input:
             raise ValueError("prior_blend_containment needs hull_input")
+        object.__setattr__(self, "hull_blend", tuple(float(w) for w in self.hull_blend))
+        if any(not 0.0 <= w <= 1.0 for w in self.hull_blend):
+            raise ValueError(f"hull_blend weights must be in [0, 1], got {list(self.hull_blend)}")
+        if self.hull_blend and not self.needs_masks:
+            raise ValueError("hull_blend needs silhouette_input or hull_input (the model takes masks)")
+        if not 0.0 <= self.hull_blend_level <= 1.0:
+            raise ValueError(f"hull_blend_level must be in [0, 1], got {self.hull_blend_level}")
 
     def blend_weight(self, views: int) -> float:
         """The prior's weight in the output at ``views`` views (``prior_blend``; 0 without)."""
         return self.prior_blend[min(views, len(self.prior_blend)) - 1] if self.prior_blend else 0.0
+
+    def hull_blend_weight(self, views: int) -> float:
+        """The hull's weight in the output at ``views`` views (``hull_blend``; 0 without)."""
+        return self.hull_blend[min(views, len(self.hull_blend)) - 1] if self.hull_blend else 0.0
 
     @property
     def levels3d(self) -> tuple[int, ...]:
@@ -185,6 +208,7 @@ class LSMConfig:
             d["unet3d_channels"] = list(d["unet3d_channels"])
         d["prior_blend"] = list(d["prior_blend"])
         d["hull_levels"] = list(d["hull_levels"])
+        d["hull_blend"] = list(d["hull_blend"])
         return d
 
     @staticmethod
@@ -225,6 +249,8 @@ class LSMOutput:
             visual hull (``prior_input`` with ``hull_input`` and a prior given); ``None`` otherwise.
         prior_blended: ``(B,)`` bool, whether each sample's output was averaged with its prior
             (``LSMConfig.prior_blend``); ``None`` where no weight applies.
+        hull_blended: ``(B,)`` bool, whether each sample's output was averaged with the visual
+            hull (``LSMConfig.hull_blend``); ``None`` where no weight applies.
     """
 
     logits: Tensor
@@ -233,6 +259,7 @@ class LSMOutput:
     prior_used: Tensor | None = None
     prior_containment: Tensor | None = None
     prior_blended: Tensor | None = None
+    hull_blended: Tensor | None = None
 
 
 class LSMFusionNet(nn.Module):
@@ -294,7 +321,7 @@ class LSMFusionNet(nn.Module):
         :class:`LSMOutput` at ``R = config.resolution``.
         """
         cfg = self.config
-        fused, weights, samples, levels = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
+        fused, weights, samples, levels, carved = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
         extras = []
         hull = used = containment = None
         if cfg.hull_input:
@@ -335,7 +362,18 @@ class LSMFusionNet(nn.Module):
                 mixed = (1.0 - w) * volume + w * prior.to(volume.dtype).clamp(0, 1)
                 volume = torch.where(blended.view(-1, 1, 1, 1), mixed, volume)
                 logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)
-        return LSMOutput(logits=logits, volume=volume, weights=weights, prior_used=used, prior_containment=containment, prior_blended=blended)
+        wh = cfg.hull_blend_weight(images.shape[1])
+        hull_blended = None
+        if wh > 0 and carved is not None:
+            hull_blended = torch.ones(volume.shape[0], dtype=torch.bool, device=volume.device) if blended is None else ~blended
+            if bool(hull_blended.any()):
+                b, v = images.shape[:2]
+                hull_q = carved.reshape(b, v, *carved.shape[1:]).prod(dim=1).to(volume.dtype)
+                volume = torch.where(hull_blended.view(-1, 1, 1, 1), (1.0 - wh) * volume + wh * hull_q, volume)
+                logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)
+        return LSMOutput(
+            logits=logits, volume=volume, weights=weights, prior_used=used, prior_containment=containment, prior_blended=blended, hull_blended=hull_blended
+        )
 
     def fused_grid(
         self,
@@ -363,12 +401,13 @@ class LSMFusionNet(nn.Module):
             ``(fused, weights)``: ``(B, grid_channels, R, R, R)`` and ``(B, V, 1, R, R, R)``
             or ``None`` (see :class:`LSMOutput`).
         """
-        fused, weights, _, _ = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
+        fused, weights, _, _, _ = self._fuse(images, K, R, t, image_size, grid_translate, grid_scale, masks)
         return fused, weights
 
     def _fuse(self, images, K, R, t, image_size, grid_translate, grid_scale, masks):
-        """:meth:`fused_grid`, the per-view silhouette samples ``(B·V, R, R, R)`` and those of
-        ``hull_levels`` ``(B·V, L, R, R, R)`` (``None`` without masks / levels)."""
+        """:meth:`fused_grid`, the per-view silhouette samples ``(B·V, R, R, R)``, those of
+        ``hull_levels`` ``(B·V, L, R, R, R)`` and those at ``hull_blend_level`` ``(B·V, R, R, R)``
+        (``None`` without masks / levels / ``hull_blend``)."""
         cfg = self.config
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
@@ -392,7 +431,7 @@ class LSMFusionNet(nn.Module):
         grids = unproject_features(
             features, Kf, Rf, tf, sizef, centers, depth_channel=cfg.depth_channel, validity_channel=cfg.validity_channel
         )  # (B·V, C + extras, R, R, R)
-        samples = levels = None
+        samples = levels = carved = None
         if cfg.needs_masks:
             res = cfg.resolution
             plain = masks.flatten(0, 1).float()
@@ -403,14 +442,18 @@ class LSMFusionNet(nn.Module):
                 flat = dilate_to_footprint(plain, Kf, Rf, tf, sizef, *footprint, fraction=fraction) if fraction > 0 else plain
                 return silhouette_samples(flat, Kf, Rf, tf, sizef, points).reshape(b * v, res, res, res)
 
-            samples = sample(0.5 if cfg.hull_footprint else 0.0)
+            main = 0.5 if cfg.hull_footprint else 0.0
+            samples = sample(main)
             if cfg.hull_levels:
                 levels = torch.stack([sample(f) for f in cfg.hull_levels], dim=1)
+            if cfg.hull_blend_weight(v) > 0:
+                f = cfg.hull_blend_level
+                carved = samples if f == main else levels[:, cfg.hull_levels.index(f)] if f in cfg.hull_levels else sample(f)
             if cfg.silhouette_input:
                 per_view = [samples.unsqueeze(1)] + ([levels] if levels is not None else [])
                 grids = torch.cat([grids] + [x.to(grids.dtype) for x in per_view], dim=1)
         fused, weights = self.fuse(self.view_block(grids), v)
-        return fused, weights, samples, levels
+        return fused, weights, samples, levels, carved
 
 
 def build_lsm(**kwargs) -> LSMFusionNet:

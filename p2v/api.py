@@ -551,6 +551,8 @@ def reconstruct(
     report["mask"] = shown_info
     if "prior" in rec.info:  # a calibrated model that takes the uncalibrated prior: whether it did
         report["prior"] = rec.info["prior"]
+    if "hull_blend" in rec.info:  # averaged with the visual hull (LSMConfig.hull_blend)
+        report["hull_blend"] = rec.info["hull_blend"]
     rec.report, rec.images, rec.names, rec.threshold = report, views.shown, names, threshold
     if rec.colmap_similarity is not None and rec.colmap_points is not None and len(rec.colmap_points):
         _sparse_point_fit(rec)

@@ -216,6 +216,9 @@ def reconstruct_calibrated(
         info["prior"] = prior_note(out, getattr(net.config, "prior_gate", 0.0), given=prior is not None, gated=gate_prior)
         if getattr(out, "prior_blended", None) is not None and bool(out.prior_blended[0]):
             info["prior"]["blend"] = net.config.blend_weight(int(images.shape[0]))  # the output is (1 − w)·network + w·prior
+    if getattr(out, "hull_blended", None) is not None and bool(out.hull_blended[0]):
+        # the output is (1 − w)·output + w·(the visual hull carved at hull_blend_level of a voxel's footprint)
+        info["hull_blend"] = {"weight": net.config.hull_blend_weight(int(images.shape[0])), "level": net.config.hull_blend_level}
     return Reconstruction(prob, placement, "calibrated", info)
 
 

@@ -14,6 +14,12 @@ mean IoU over its view counts; the other sets only report what that threshold gi
 beside always, never and the per-object oracle. Inputs only: containment needs no ground
 truth.
 
+The same records choose the two averages of ``LSMConfig``: with the prior (``prior_blend``,
+from a containment ``prior_blend_containment``) and, for the outputs not averaged with the
+prior (objects unlike the categories), with the visual hull carved at a quarter of a voxel's
+footprint (``hull_blend``); per view count, the weights with the highest mean IoU on the
+``--select`` set, in that order.
+
     python scripts/bench_prior_gate.py --checkpoint p2v/weights/lsm-ctx-fusion-32 \\
         --select data/train:val --sets cats=data/eval_cats heldout=data/eval_heldout ood=data/eval_ood \\
         --views 1 2 3 4 5 8 --out docs/results/prior_gate
@@ -52,7 +58,11 @@ def measure(model, prior, root: str, split: str, views: list[int], max_per_categ
     from p2v.data.r2n2 import R2N2Dataset, collate
     from p2v.metrics import iou
 
-    ds = R2N2Dataset(root, split=split, n_views=max(views), resolution=model.config.resolution, preprocess=Preprocess(train=False), random_views=False, max_objects_per_category=max_per_category)
+    from calib.hull import dilate_to_footprint, grid_center_and_voxel, silhouette_samples
+    from lsm_fusion.unproject import grid_centers
+
+    res = model.config.resolution
+    ds = R2N2Dataset(root, split=split, n_views=max(views), resolution=res, preprocess=Preprocess(train=False), random_views=False, max_objects_per_category=max_per_category)
     records = []
     loader = DataLoader(ds, batch_size=1, shuffle=False, num_workers=0, collate_fn=collate)
     for batch in tqdm(loader, desc=f"{Path(root).name}:{split}", disable=not progress):
@@ -65,12 +75,19 @@ def measure(model, prior, root: str, split: str, views: list[int], max_per_categ
                 p = prior(batch["images"][:, :v])
                 with_p = model(*args, masks=masks, prior=p)
                 without = model(*args, masks=masks, prior=None)
+                # the visual hull carved at HULL_BLEND_LEVEL of a voxel's footprint (LSMConfig.hull_blend_level)
+                centers = grid_centers(batch["grid_translate"].float(), batch["grid_scale"].float(), res)
+                cams = [batch[k][0, :v].float() for k in ("K", "R", "t", "image_size")]
+                grown = dilate_to_footprint(masks[0].float(), *cams, *grid_center_and_voxel(centers, v), fraction=HULL_BLEND_LEVEL)
+                hull = silhouette_samples(grown, *cams, centers.reshape(1, -1, 3)).reshape(v, res, res, res).prod(0)[None]
             rec["views"][v] = {
                 "containment": float(with_p.prior_containment[0]),
                 "with": float(iou(with_p.volume.float(), gt, thresholds=(0.3,))[0, 0]),
                 "without": float(iou(without.volume.float(), gt, thresholds=(0.3,))[0, 0]),
                 # the output averaged with the prior, weight w on the prior (w = 1: Pix2Vox++ alone)
                 "blend": [float(iou(((1 - w) * with_p.volume.float() + w * p.float()), gt, thresholds=(0.3,))[0, 0]) for w in BLEND_GRID],
+                # the output (with / without the prior) averaged with that hull, weight w on the hull
+                **{f"hull_{k}": [float(iou(((1 - w) * out.volume.float() + w * hull), gt, thresholds=(0.3,))[0, 0]) for w in HULL_BLEND_GRID] for k, out in (("with", with_p), ("without", without))},
             }
         records.append(rec)
     return records
@@ -80,18 +97,25 @@ BLEND_GRID = tuple(round(0.1 * k, 1) for k in range(11))
 
 
 BLEND_CONTAINMENT_GRID = tuple(round(0.6 + 0.05 * k, 2) for k in range(8))
+HULL_BLEND_GRID = tuple(round(0.1 * k, 1) for k in range(9))
+HULL_BLEND_LEVEL = 0.25  # LSMConfig.hull_blend_level's default
 GATE_GRID = np.round(np.arange(0.50, 1.0001, 0.01), 2)
 
 
-def gated(records: list[dict[str, Any]], v: int, tau: float, blend: float = 0.0, blend_from: float = 0.0) -> float:
+def gated(records: list[dict[str, Any]], v: int, tau: float, blend: float = 0.0, blend_from: float = 0.0, hull: float = 0.0) -> float:
     """Mean IoU with the prior used where containment reaches ``tau`` (and, where it reaches
-    ``blend_from`` too, the output averaged with it at weight ``blend``), the model without it elsewhere."""
+    ``blend_from`` too, the output averaged with it at weight ``blend``), the model without it
+    elsewhere; the outputs not averaged with the prior averaged with the visual hull at weight
+    ``hull`` (``LSMFusionNet.forward``'s order)."""
     k = BLEND_GRID.index(round(blend, 1))
+    kh = HULL_BLEND_GRID.index(round(hull, 1))
 
     def one(x: dict[str, Any]) -> float:
-        if x["containment"] < tau:
-            return x["without"]
-        return x["blend"][k] if x["containment"] >= blend_from else x["with"]
+        used = x["containment"] >= tau
+        if used and blend > 0 and x["containment"] >= blend_from:
+            return x["blend"][k]
+        src = "with" if used else "without"
+        return x[f"hull_{src}"][kh] if hull > 0 else x[src]
 
     vals = [one(r["views"][v]) for r in records]
     return float(np.mean(vals)) if vals else float("nan")
@@ -118,30 +142,52 @@ def choose_threshold(records: list[dict[str, Any]], views: list[int], grid: np.n
     return float(grid[int(np.argmax(scores))])
 
 
+def choose_hull_blend(records: list[dict[str, Any]], views: list[int], tau: float, blend: dict[int, float], blend_from: float) -> dict[int, float]:
+    """Per view count, the hull's weight with the highest mean IoU given the gate and the average
+    with the prior (ties: the lowest); 0 where the records have no hull averages (older runs)."""
+    if not records or "hull_with" not in records[0]["views"][views[0]]:
+        return {v: 0.0 for v in views}
+    return {v: float(HULL_BLEND_GRID[int(np.argmax([gated(records, v, tau, blend[v], blend_from, w) for w in HULL_BLEND_GRID]))]) for v in views}
+
+
 def choose(records: list[dict[str, Any]], views: list[int]) -> dict[str, Any]:
-    """The gate threshold, then the average with the prior, chosen on ``records``: the results' choice entries."""
+    """The gate threshold, then the average with the prior, then the average with the hull, chosen on
+    ``records``: the results' choice entries."""
     tau = choose_threshold(records, views, GATE_GRID)
     blend_from, blend = choose_blend(records, views, tau)
-    return {"threshold": tau, "blend": {"containment": blend_from, "weights": {str(v): w for v, w in blend.items()}}, "blend_grid": list(BLEND_GRID)}
+    hull = choose_hull_blend(records, views, tau, blend, blend_from)
+    return {
+        "threshold": tau,
+        "blend": {"containment": blend_from, "weights": {str(v): w for v, w in blend.items()}},
+        "blend_grid": list(BLEND_GRID),
+        "hull_blend": {"level": HULL_BLEND_LEVEL, "weights": {str(v): w for v, w in hull.items()}},
+        "hull_blend_grid": list(HULL_BLEND_GRID),
+    }
 
 
-def _summary_args(results: dict[str, Any]) -> tuple[float, dict[int, float], float]:
-    """``(tau, weights, blend_from)`` of a results dict (as :func:`summarise` takes them)."""
+def _summary_args(results: dict[str, Any]) -> tuple[float, dict[int, float], float, dict[int, float]]:
+    """``(tau, weights, blend_from, hull weights)`` of a results dict (as :func:`summarise` takes them)."""
     b = results["blend"]
-    return results["threshold"], {int(v): w for v, w in b["weights"].items()}, b["containment"]
+    h = results.get("hull_blend", {}).get("weights", {})
+    return results["threshold"], {int(v): w for v, w in b["weights"].items()}, b["containment"], {int(v): w for v, w in h.items()}
 
 
-def summarise(records: list[dict[str, Any]], views: list[int], tau: float, blend: dict[int, float] | None = None, blend_from: float = 0.0) -> dict[str, Any]:
+def summarise(
+    records: list[dict[str, Any]], views: list[int], tau: float, blend: dict[int, float] | None = None, blend_from: float = 0.0, hull: dict[int, float] | None = None
+) -> dict[str, Any]:
     out = {}
     for v in views:
         rows = [r["views"][v] for r in records]
+        wb, wh = (blend or {}).get(v, 0.0), (hull or {}).get(v, 0.0)
         out[v] = {
             "with_prior": float(np.mean([r["with"] for r in rows])),
             "without_prior": float(np.mean([r["without"] for r in rows])),
             "prior_alone": float(np.mean([r["blend"][-1] for r in rows])),
             "gated": gated(records, v, tau),
-            "gated_blend": gated(records, v, tau, (blend or {}).get(v, 0.0), blend_from),
-            "share_blended": float(np.mean([r["containment"] >= max(tau, blend_from) for r in rows])) if (blend or {}).get(v, 0.0) > 0 else 0.0,
+            "gated_blend": gated(records, v, tau, wb, blend_from),
+            "share_blended": float(np.mean([r["containment"] >= max(tau, blend_from) for r in rows])) if wb > 0 else 0.0,
+            "gated_blend_hull": gated(records, v, tau, wb, blend_from, wh),
+            "share_hull_blended": (1.0 - (float(np.mean([r["containment"] >= max(tau, blend_from) for r in rows])) if wb > 0 else 0.0)) if wh > 0 else 0.0,
             "oracle": float(np.mean([max(r["with"], r["without"]) for r in rows])),
             "share_gated_out": float(np.mean([r["containment"] < tau for r in rows])),
             "containment_median": float(np.median([r["containment"] for r in rows])),
@@ -206,17 +252,17 @@ def main(argv: list[str] | None = None) -> int:
     cfg = net.config
     if not (getattr(cfg, "prior_input", False) and getattr(cfg, "hull_input", False)):
         raise SystemExit(f"{args.checkpoint}: needs a calibrated model with prior_input and hull_input")
-    if cfg.prior_gate:
-        raise SystemExit(f"{args.checkpoint} already gates its prior (prior_gate={cfg.prior_gate}); measure the ungated model")
+    if cfg.prior_gate or cfg.prior_blend or cfg.hull_blend:
+        raise SystemExit(f"{args.checkpoint} already gates or averages its output (prior_gate / prior_blend / hull_blend); measure the model without them")
     model = inference_model(net, "cpu", bf16=False)
     prior = UncalibratedPrior(None, "cpu")
     t0 = time.perf_counter()
     sel_root, sel_split = _parse_root(args.select, "val")
     sel = measure(model, prior, sel_root, sel_split, args.views, args.select_max_objects_per_category)
     results: dict[str, Any] = {"checkpoint": args.checkpoint or "bundled", "machine": describe(), "views": args.views, **choose(sel, args.views)}
-    tau, blend, blend_from = _summary_args(results)
+    tau, blend, blend_from, hull = _summary_args(results)
     results |= {
-        "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau, blend, blend_from), "records": sel},
+        "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau, blend, blend_from, hull), "records": sel},
         "sets": {},
         "note": "IoU@0.3, data set's cameras; containment = prior mass inside the visual hull of the silhouettes (inputs only)",
     }
@@ -226,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
         name, _, spec = item.partition("=")
         root, split = _parse_root(spec, "test")
         recs = measure(model, prior, root, split, args.views, args.max_objects_per_category)
-        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau, blend, blend_from), "records": recs}
+        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau, blend, blend_from, hull), "records": recs}
         results["seconds"] = time.perf_counter() - t0
         write_json(out.with_suffix(".json"), results)
     results["seconds"] = time.perf_counter() - t0
@@ -244,15 +290,15 @@ def report_from_records(args) -> int:
     sel = _int_views(old["select"]["records"])
     views = [int(v) for v in old["views"]]
     results = {**{k: old[k] for k in ("checkpoint", "machine", "note") if k in old}, "views": views, **choose(sel, views)}
-    tau, blend, blend_from = _summary_args(results)
+    tau, blend, blend_from, hull = _summary_args(results)
     results |= {
-        "select": {"name": old["select"]["name"], "summary": summarise(sel, views, tau, blend, blend_from), "records": sel},
+        "select": {"name": old["select"]["name"], "summary": summarise(sel, views, tau, blend, blend_from, hull), "records": sel},
         "sets": {},
         "from_records": Path(args.from_records).name,
     }
     for name, entry in old["sets"].items():
         recs = _int_views(entry["records"])
-        results["sets"][name] = {**{k: entry[k] for k in ("root", "split") if k in entry}, "summary": summarise(recs, views, tau, blend, blend_from), "records": recs}
+        results["sets"][name] = {**{k: entry[k] for k in ("root", "split") if k in entry}, "summary": summarise(recs, views, tau, blend, blend_from, hull), "records": recs}
     finish(results, views, Path(args.out))
     return 0
 
@@ -264,13 +310,16 @@ def finish(results: dict[str, Any], views: list[int], out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out.with_suffix(".json"), results)
     sel = results["select"]["records"]
-    tau, blend, blend_from = _summary_args(results)
+    tau, blend, blend_from, hull = _summary_args(results)
     results_plot = {**results, "sets": {results["select"]["name"]: {"records": sel}, **results["sets"]}}
     plot(results_plot, views, out.with_suffix(".png"))
-    print(f"threshold {tau:.2f}, averaged with the prior from containment {blend_from:.2f} at weights " + " ".join(f"{v}v {w:.1f}" for v, w in blend.items()) + f" (chosen on {results['select']['name']})")
+    print(
+        f"threshold {tau:.2f}, averaged with the prior from containment {blend_from:.2f} at weights " + " ".join(f"{v}v {w:.1f}" for v, w in blend.items())
+        + ", with the hull elsewhere at " + " ".join(f"{v}v {w:.1f}" for v, w in hull.items()) + f" (chosen on {results['select']['name']})"
+    )
     for name, entry in [(results["select"]["name"], results["select"])] + list(results["sets"].items()):
         s = entry["summary"]
-        print(f"{name}: " + "  ".join(f"{v}v with {s[v]['with_prior']:.3f} without {s[v]['without_prior']:.3f} gated {s[v]['gated']:.3f} (out {s[v]['share_gated_out']:.0%}) +average {s[v]['gated_blend']:.3f} ({s[v]['share_blended']:.0%}) prior {s[v]['prior_alone']:.3f}" for v in views))
+        print(f"{name}: " + "  ".join(f"{v}v with {s[v]['with_prior']:.3f} without {s[v]['without_prior']:.3f} gated {s[v]['gated']:.3f} (out {s[v]['share_gated_out']:.0%}) +average {s[v]['gated_blend']:.3f} ({s[v]['share_blended']:.0%}) +hull {s[v]['gated_blend_hull']:.3f} ({s[v]['share_hull_blended']:.0%}) prior {s[v]['prior_alone']:.3f}" for v in views))
 
 
 if __name__ == "__main__":

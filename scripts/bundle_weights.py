@@ -26,6 +26,8 @@ def main() -> None:
     ap.add_argument("--prior-gate", type=float, default=None, help="calibrated: LSMConfig.prior_gate of the shipped model (scripts/bench_prior_gate.py chooses it)")
     ap.add_argument("--prior-blend", type=float, nargs="+", default=None, metavar="W", help="calibrated: LSMConfig.prior_blend, the prior's weight in the output at 1, 2, … views (scripts/bench_prior_gate.py chooses it)")
     ap.add_argument("--prior-blend-containment", type=float, default=None, help="calibrated: LSMConfig.prior_blend_containment (scripts/bench_prior_gate.py chooses it)")
+    ap.add_argument("--hull-blend", type=float, nargs="+", default=None, metavar="W", help="calibrated: LSMConfig.hull_blend, the visual hull's weight in the output at 1, 2, … views (scripts/bench_prior_gate.py chooses it)")
+    ap.add_argument("--hull-blend-level", type=float, default=None, help="calibrated: LSMConfig.hull_blend_level (default 0.25, what scripts/bench_prior_gate.py measures)")
     args = ap.parse_args()
 
     from p2v.checkpoint import BUNDLED, WEIGHTS_DIR, load_checkpoint, save_checkpoint
@@ -33,12 +35,19 @@ def main() -> None:
     model, meta = load_checkpoint(args.checkpoint)
     if meta["route"] != args.route:
         raise SystemExit(f"checkpoint is of the {meta['route']} route, not {args.route}")
-    if args.prior_gate is not None or args.prior_blend is not None or args.prior_blend_containment is not None:
+    tuple_or_none = lambda x: tuple(x) if x is not None else None  # noqa: E731
+    changes = {
+        "prior_gate": args.prior_gate,
+        "prior_blend": tuple_or_none(args.prior_blend),
+        "prior_blend_containment": args.prior_blend_containment,
+        "hull_blend": tuple_or_none(args.hull_blend),
+        "hull_blend_level": args.hull_blend_level,
+    }
+    if any(v is not None for v in changes.values()):
         import dataclasses
 
         if args.route != "calibrated":
-            raise SystemExit("--prior-gate and --prior-blend… are for calibrated models")
-        changes = {"prior_gate": args.prior_gate, "prior_blend": tuple(args.prior_blend) if args.prior_blend is not None else None, "prior_blend_containment": args.prior_blend_containment}
+            raise SystemExit("--prior-gate, --prior-blend… and --hull-blend… are for calibrated models")
         model.config = dataclasses.replace(model.config, **{k: v for k, v in changes.items() if v is not None})  # validated by LSMConfig
         meta["model_config"] = model.config.to_dict()
     train_cfg = dict(meta.get("train_config", {}))
@@ -60,6 +69,12 @@ def main() -> None:
         "curve": meta.get("curve", []),
         "best_val_iou": meta.get("best_val_iou"),
     }
+    if args.route == "uncalibrated" and hasattr(model.encoder, "backbone"):
+        # the int8 encoder's activation ranges for these weights (scripts/calibrate_int8.py)
+        from p2v.models import quantized
+
+        model.encoder.__dict__.pop("int8_scales", None)
+        out["int8_encoder"] = {"calibration": "the bundled example objects, 24 views", "scales": quantized.calibrate(model.encoder, quantized.example_images())}
     stem = WEIGHTS_DIR / BUNDLED[args.route]
     save_checkpoint(stem, model, out, dtype=torch.float16)
     size = stem.with_suffix(".safetensors").stat().st_size

@@ -360,3 +360,69 @@ def test_hull_levels_sample_between_the_centre_and_the_touching_hull():
     with pytest.raises(ValueError, match="hull_levels"):
         LSMConfig(**SMALL, hull_input=True, hull_levels=(1.5,))
     assert LSMConfig.from_dict(LSMConfig(**SMALL, hull_input=True, hull_levels=(0, 0.25)).to_dict()).hull_levels == (0.0, 0.25)
+
+
+def test_hull_blend_averages_the_hull_in_where_the_prior_is_not():
+    """``hull_blend``: per view count the weight of the hull carved at ``hull_blend_level`` in the output,
+    for the samples whose output was not averaged with the prior (here: the gated-out one)."""
+    from calib.hull import dilate_to_footprint, grid_center_and_voxel, silhouette_samples
+
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="hull_blend needs"):
+        LSMConfig(**SMALL, hull_blend=(0.5,))
+    with pytest.raises(ValueError, match="hull_blend weights"):
+        LSMConfig(**SMALL, hull_input=True, hull_blend=(1.5,))
+    cfg = LSMConfig(**SMALL, prior_input=True, hull_input=True, prior_gate=0.8, prior_blend=(0.5,))
+    both = LSMConfig(**{**cfg.to_dict(), "hull_blend": [0.0, 0.4]})
+    assert LSMConfig.from_dict(both.to_dict()) == both and [both.hull_blend_weight(v) for v in (1, 2, 5)] == [0.0, 0.4, 0.4]
+    model = LSMFusionNet(cfg).eval()
+    blended = LSMFusionNet(both).eval()
+    blended.load_state_dict(model.state_dict())
+    b = _batch(b=2, v=2, size=224)
+    b["masks"] = torch.zeros_like(b["masks"])
+    b["masks"][..., 60:170, 50:180] = 1.0
+    # cameras of 224-pixel images (a footprint of a few pixels), the network's input at 64 pixels
+    small = dict(b, images=torch.randn(2, 2, 3, 64, 64), masks=torch.nn.functional.interpolate(b["masks"].flatten(0, 1), size=64).reshape(2, 2, 1, 64, 64))
+    args = [small[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    prior = torch.zeros(2, 32, 32, 32)
+    prior[0, 14:18, 14:18, 14:18] = 1.0  # inside the hull: used and averaged in
+    prior[1] = 1.0  # gated out: the hull is averaged in instead
+    with torch.no_grad():
+        plain, out = model(*args, masks=small["masks"], prior=prior), blended(*args, masks=small["masks"], prior=prior)
+        one_view = blended(*[a[:, :1] if a.ndim > 2 and a.shape[1] == 2 else a for a in args], masks=small["masks"][:, :1], prior=prior)
+    assert out.prior_blended.tolist() == [True, False] and out.hull_blended.tolist() == [False, True]
+    torch.testing.assert_close(out.volume[0], plain.volume[0])  # the prior's average (the same in both models)
+    centers = grid_centers(small["grid_translate"], small["grid_scale"], 32)
+    cams = [small[k][1] for k in ("K", "R", "t", "image_size")]
+    grown = dilate_to_footprint(small["masks"][1], *cams, *grid_center_and_voxel(centers[1:], 2), fraction=0.25)
+    hull = silhouette_samples(grown, *cams, centers[1].reshape(1, -1, 3)).reshape(2, 32, 32, 32).prod(0)
+    assert 0 < float(hull.mean()) < 1
+    torch.testing.assert_close(out.volume[1], 0.6 * plain.volume[1] + 0.4 * hull, atol=1e-5, rtol=1e-4)
+    assert one_view.hull_blended is None  # weight 0 at one view
+
+
+def test_bench_prior_gate_chooses_the_hull_weight_where_the_prior_is_not_averaged_in():
+    """scripts/bench_prior_gate.py: on records where averaging with the hull helps the objects that
+    contradict the prior (and would hurt the others), the hull weight is chosen for those alone."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("bench_prior_gate", Path(__file__).resolve().parents[1] / "scripts" / "bench_prior_gate.py")
+    bpg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bpg)
+    hw = bpg.HULL_BLEND_GRID
+
+    def rec(containment, without, hull_gain):
+        row = {"containment": containment, "with": 0.8, "without": without, "blend": [0.8 + 0.01 * k for k in range(6)] + [0.85] * 5,
+               "hull_with": [0.8 - w for w in hw], "hull_without": [without + hull_gain * w * (1.2 - w) for w in hw]}
+        return {"views": {8: row}}
+
+    records = [rec(0.95, 0.6, 0.0) for _ in range(5)] + [rec(0.2, 0.5, 0.5) for _ in range(5)]
+    choice = bpg.choose(records, [8])
+    assert choice["threshold"] > 0.2 and choice["blend"]["weights"]["8"] > 0  # category-like objects: the prior
+    assert choice["hull_blend"]["weights"]["8"] == 0.6  # the rest: the hull, at the weight that maximises w (1.2 - w)
+    tau, blend, blend_from, hull = bpg._summary_args(choice)
+    s = bpg.summarise(records, [8], tau, blend, blend_from, hull)[8]
+    assert s["gated_blend_hull"] > s["gated_blend"] and s["share_hull_blended"] == 0.5
+    old = [{"views": {8: {k: v for k, v in r["views"][8].items() if not k.startswith("hull_")}}} for r in records]
+    assert bpg.choose(old, [8])["hull_blend"]["weights"]["8"] == 0.0  # records of older runs: no hull average
