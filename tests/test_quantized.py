@@ -5,8 +5,6 @@ from __future__ import annotations
 import copy
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -104,16 +102,26 @@ def test_lsm_has_no_int8_form_and_stays_float(monkeypatch):
     assert not inference_model(net, "cpu").p2v_inference.get("int8_encoder")
 
 
-def test_calibrate_script_writes_the_scales_into_the_checkpoint(tmp_path):
+def _script(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_calibrate_script_writes_the_scales_into_the_checkpoint(tmp_path, capsys):
     stem = tmp_path / "pix2voxpp-F-32"
     for suffix in (".json", ".safetensors"):
         shutil.copy(ROOT / "p2v" / "weights" / f"pix2voxpp-F-32{suffix}", stem.with_suffix(suffix))
     meta = json.loads(stem.with_suffix(".json").read_text())
     del meta["int8_encoder"]
     stem.with_suffix(".json").write_text(json.dumps(meta))
-    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "calibrate_int8.py"), "--checkpoint", str(stem), "--views", "2"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    script = _script("calibrate_int8")
+    assert script.main(["--checkpoint", str(stem), "--views", "2"]) == 0
     stored = json.loads(stem.with_suffix(".json").read_text())["int8_encoder"]
     assert len(stored["scales"]) == 18 and stored["relative_error"] < 0.05 and "6 views" in stored["calibration"]
-    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "calibrate_int8.py"), "--checkpoint", str(tmp_path / "missing")], capture_output=True, text=True)
-    assert bad.returncode == 2 and bad.stderr.startswith("error:") and "Traceback" not in bad.stderr
+    assert script.main(["--checkpoint", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "Traceback" not in err
