@@ -154,6 +154,8 @@ def prepare_fast(model: nn.Module, use_bf16: bool, device: torch.device, **overr
         "channels_last": (row.channels_last_2d_inference, row.channels_last_3d_inference),
         "fusion_channel_block": row.fusion_channel_block,
     }
+    # the int8 encoder where this CPU's row takes it (the bundled Pix2Vox++/F carries its ranges; the random
+    # weights here are calibrated on the example's views)
     int8 = overrides.pop("int8", use_int8(device) and not use_bf16)
     kw.update(overrides)
     fast = prepare_for_inference(copy.deepcopy(model), **kw)

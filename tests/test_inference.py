@@ -236,10 +236,18 @@ def test_inference_model_applies_the_cpu_row(f32_model, monkeypatch, kind):
     fast = inference_model(f32_model, "cpu")
     assert fast.fusion.channel_block == (8 if kind == "avx2" else 1)
     assert fast.p2v_inference["bf16"] is (kind == "amx")
-    int8 = kind == "avx2" and int8_available()  # AVX2: the int8 encoder (p2v.models.quantized)
+    assert not isinstance(fast.encoder, Int8Encoder)  # no stored int8 ranges: the fp32 encoder
+    assert fast.encoder.layer1[0].weight.is_contiguous(memory_format=torch.channels_last)
+    int8 = kind == "avx2" and int8_available()  # AVX2: the int8 encoder (p2v.models.quantized) where ranges are stored
+    if int8:
+        from p2v.models.quantized import calibrate, example_images
+
+        f32_model.encoder.int8_scales = calibrate(f32_model.encoder, example_images(1))
+        try:
+            fast = inference_model(f32_model, "cpu")
+        finally:
+            del f32_model.encoder.int8_scales
     assert isinstance(fast.encoder, Int8Encoder) is int8
-    if not int8:
-        assert fast.encoder.layer1[0].weight.is_contiguous(memory_format=torch.channels_last)
     if kind == "avx2":
         x = torch.randn(1, 2, 3, 224, 224)
         with torch.inference_mode():

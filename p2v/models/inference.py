@@ -31,7 +31,9 @@ Nothing here changes what a trained network computes beyond rounding; it changes
   ResNet stem, the encoder's pooled blocks): ``maxpool(relu(x)) == relu(maxpool(x))``
   exactly, and the ReLU then touches a quarter of the values.
 * :func:`inference_model` also puts Pix2Vox++'s image encoder in int8 where that pays
-  (:mod:`p2v.models.quantized`; ``p2v.cpu``'s ``int8_encoder_inference``);
+  (:mod:`p2v.models.quantized`; ``p2v.cpu``'s ``int8_encoder_inference``) and the checkpoint
+  carries the int8 activation ranges (``scripts/calibrate_int8.py``; the bundled one does), or
+  wherever ``int8`` is forced;
 * :func:`prepare_for_inference` does all of it plus channels-last, in place;
   :func:`inference_model` makes such a copy with this CPU's choices (:mod:`p2v.cpu`: which
   convolution families go channels-last, the fusion's form, bf16 only where it pays; the
@@ -56,7 +58,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from p2v.cpu import choices, use_bf16, use_int8
+from p2v.cpu import choices, requested_precision, use_bf16, use_int8
 from p2v.models.decoder import Decoder
 from p2v.models.fusion import MultiScaleContextFusion, _check, _ScoredFusion
 
@@ -514,8 +516,8 @@ def inference_model(
         channels_last=(row.channels_last_2d_inference, row.channels_last_3d_inference),
         fusion_channel_block=row.fusion_channel_block,
     )
-    if use_int8(device, bf16):
-        use_int8_encoder(fast, model)
+    if use_int8(device, bf16) and (requested_precision(bf16) == "int8" or has_int8_scales(model)):
+        use_int8_encoder(fast, model)  # "auto": only a checkpoint with stored ranges (a calibration pass would cost more than it saves)
     model.train(was_training)
     return fast
 
@@ -525,6 +527,12 @@ def has_int8_form(model: nn.Module) -> bool:
     from p2v.models.encoder import Encoder
 
     return isinstance(getattr(model, "encoder", None), Encoder)
+
+
+def has_int8_scales(model: nn.Module) -> bool:
+    """Whether ``model``'s encoder carries the activation ranges of its int8 form (a checkpoint calibrated
+    by ``scripts/calibrate_int8.py``, as the bundled Pix2Vox++/F is)."""
+    return has_int8_form(model) and getattr(model.encoder, "int8_scales", None) is not None
 
 
 def use_int8_encoder(fast: nn.Module, model: nn.Module) -> bool:
@@ -641,6 +649,7 @@ __all__ = [
     "use_channels_last_context",
     "use_fast_fusion",
     "has_int8_form",
+    "has_int8_scales",
     "use_gemm_conv_transpose",
     "use_int8_encoder",
     "use_mkldnn_conv3d",

@@ -21,8 +21,10 @@ Static quantization needs each activation's range. :func:`calibrate` measures th
 and returns them as ``{name: [scale, zero_point]}``; a checkpoint stores them under
 ``"int8_encoder"`` (``scripts/calibrate_int8.py``), :func:`p2v.checkpoint.load_checkpoint`
 hands them to the encoder (``Encoder.int8_scales``) and :func:`int8_encoder` builds from them
-with no calibration pass. A checkpoint without them is calibrated on the bundled example's
-views (:func:`example_images`, two per object: 0.8 s) when first built.
+with no calibration pass. The fast path uses int8 only for a checkpoint that carries them
+(a calibration pass, 0.7 s, would pay only after about a hundred views), unless int8 is forced
+(``P2V_PRECISION=int8``): then a checkpoint without them is calibrated on the bundled
+example's views (:func:`example_images`, two per object) when first built.
 
 Eager-mode quantization (``torch.ao.quantization.prepare`` / ``convert``) on an explicit
 quantizable copy: FX graph mode would trace the model through ``torch._dynamo``, whose import
