@@ -116,12 +116,16 @@ class HullGrids:
         return self.hull >= threshold
 
 
-def carve(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, centers: Tensor, footprint: bool = False) -> HullGrids:
+def carve(
+    masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, centers: Tensor, footprint: bool = False, fraction: float = 0.5
+) -> HullGrids:
     """Carve the grids of ``B`` samples from their ``V`` silhouettes each.
 
     ``footprint``: keep voxels whose projection touches every silhouette (the masks grown by
     :func:`dilate_to_footprint`), not only those whose centre projects inside: the hull then
-    contains the voxelised object. Default: centres only.
+    contains the voxelised object. Default: centres only. ``fraction``: with ``footprint``, the
+    fraction of the footprint the silhouettes are grown by (0.5: touching; 0.25: the hull the
+    calibrated model's ``hull_blend`` averages in).
 
     Args:
         masks: ``(B, V, 1, h, w)`` silhouettes in [0, 1].
@@ -140,7 +144,9 @@ def carve(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, ce
     res = centers.shape[1]
     flat = masks.flatten(0, 1)
     if footprint:
-        flat = dilate_to_footprint(flat, K.flatten(0, 1), R.flatten(0, 1), t.flatten(0, 1), image_size.flatten(0, 1), *grid_center_and_voxel(centers, v))
+        flat = dilate_to_footprint(
+            flat, K.flatten(0, 1), R.flatten(0, 1), t.flatten(0, 1), image_size.flatten(0, 1), *grid_center_and_voxel(centers, v), fraction=fraction
+        )
     s = silhouette_samples(
         flat, K.flatten(0, 1), R.flatten(0, 1), t.flatten(0, 1), image_size.flatten(0, 1), centers.reshape(b, -1, 3)
     ).reshape(b, v, res, res, res)

@@ -150,35 +150,37 @@ class LSMConfig:
             raise ValueError("prior_gate needs prior_input and hull_input")
         if self.unet3d_channels is not None:
             object.__setattr__(self, "unet3d_channels", tuple(int(c) for c in self.unet3d_channels))
-        object.__setattr__(self, "hull_levels", tuple(float(f) for f in self.hull_levels))
-        if any(not 0.0 <= f <= 1.0 for f in self.hull_levels):
-            raise ValueError(f"hull_levels must be in [0, 1], got {list(self.hull_levels)}")
-        if self.hull_levels and not self.needs_masks:
-            raise ValueError("hull_levels needs silhouette_input or hull_input")
-        object.__setattr__(self, "prior_blend", tuple(float(w) for w in self.prior_blend))
-        if any(not 0.0 <= w <= 1.0 for w in self.prior_blend):
-            raise ValueError(f"prior_blend weights must be in [0, 1], got {list(self.prior_blend)}")
-        if self.prior_blend and not self.prior_input:
-            raise ValueError("prior_blend needs prior_input")
+        self._fractions("hull_levels", "hull_levels", self.needs_masks, "silhouette_input or hull_input")
+        self._fractions("prior_blend", "prior_blend weights", self.prior_input, "prior_input")
         if not 0.0 <= self.prior_blend_containment <= 1.0:
             raise ValueError(f"prior_blend_containment must be in [0, 1], got {self.prior_blend_containment}")
         if self.prior_blend_containment > 0 and not self.hull_input:
             raise ValueError("prior_blend_containment needs hull_input")
-        object.__setattr__(self, "hull_blend", tuple(float(w) for w in self.hull_blend))
-        if any(not 0.0 <= w <= 1.0 for w in self.hull_blend):
-            raise ValueError(f"hull_blend weights must be in [0, 1], got {list(self.hull_blend)}")
-        if self.hull_blend and not self.needs_masks:
-            raise ValueError("hull_blend needs silhouette_input or hull_input (the model takes masks)")
+        self._fractions("hull_blend", "hull_blend weights", self.needs_masks, "silhouette_input or hull_input (the model takes masks)")
         if not 0.0 <= self.hull_blend_level <= 1.0:
             raise ValueError(f"hull_blend_level must be in [0, 1], got {self.hull_blend_level}")
 
+    def _fractions(self, name: str, what: str, allowed: bool, needs: str) -> None:
+        """Store field ``name`` as a tuple of floats, each in [0, 1], non-empty only where ``allowed``."""
+        values = tuple(float(x) for x in getattr(self, name))
+        object.__setattr__(self, name, values)
+        if any(not 0.0 <= x <= 1.0 for x in values):
+            raise ValueError(f"{what} must be in [0, 1], got {list(values)}")
+        if values and not allowed:
+            raise ValueError(f"{name} needs {needs}")
+
+    @staticmethod
+    def _at_views(weights: tuple[float, ...], views: int) -> float:
+        """``weights[min(views, len) − 1]``: per view count, the last for every count beyond; 0 without."""
+        return weights[min(views, len(weights)) - 1] if weights else 0.0
+
     def blend_weight(self, views: int) -> float:
         """The prior's weight in the output at ``views`` views (``prior_blend``; 0 without)."""
-        return self.prior_blend[min(views, len(self.prior_blend)) - 1] if self.prior_blend else 0.0
+        return self._at_views(self.prior_blend, views)
 
     def hull_blend_weight(self, views: int) -> float:
         """The hull's weight in the output at ``views`` views (``hull_blend``; 0 without)."""
-        return self.hull_blend[min(views, len(self.hull_blend)) - 1] if self.hull_blend else 0.0
+        return self._at_views(self.hull_blend, views)
 
     @property
     def levels3d(self) -> tuple[int, ...]:
@@ -361,7 +363,6 @@ class LSMFusionNet(nn.Module):
             if bool(blended.any()):
                 mixed = (1.0 - w) * volume + w * prior.to(volume.dtype).clamp(0, 1)
                 volume = torch.where(blended.view(-1, 1, 1, 1), mixed, volume)
-                logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)
         wh = cfg.hull_blend_weight(images.shape[1])
         hull_blended = None
         if wh > 0 and carved is not None:
@@ -370,7 +371,8 @@ class LSMFusionNet(nn.Module):
                 b, v = images.shape[:2]
                 hull_q = carved.reshape(b, v, *carved.shape[1:]).prod(dim=1).to(volume.dtype)
                 volume = torch.where(hull_blended.view(-1, 1, 1, 1), (1.0 - wh) * volume + wh * hull_q, volume)
-                logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)
+        if any(m is not None and bool(m.any()) for m in (blended, hull_blended)):
+            logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)  # the averaged output's logits
         return LSMOutput(
             logits=logits, volume=volume, weights=weights, prior_used=used, prior_containment=containment, prior_blended=blended, hull_blended=hull_blended
         )

@@ -58,7 +58,7 @@ def measure(model, prior, root: str, split: str, views: list[int], max_per_categ
     from p2v.data.r2n2 import R2N2Dataset, collate
     from p2v.metrics import iou
 
-    from calib.hull import dilate_to_footprint, grid_center_and_voxel, silhouette_samples
+    from calib.hull import carve
     from lsm_fusion.unproject import grid_centers
 
     res = model.config.resolution
@@ -77,9 +77,8 @@ def measure(model, prior, root: str, split: str, views: list[int], max_per_categ
                 without = model(*args, masks=masks, prior=None)
                 # the visual hull carved at HULL_BLEND_LEVEL of a voxel's footprint (LSMConfig.hull_blend_level)
                 centers = grid_centers(batch["grid_translate"].float(), batch["grid_scale"].float(), res)
-                cams = [batch[k][0, :v].float() for k in ("K", "R", "t", "image_size")]
-                grown = dilate_to_footprint(masks[0].float(), *cams, *grid_center_and_voxel(centers, v), fraction=HULL_BLEND_LEVEL)
-                hull = silhouette_samples(grown, *cams, centers.reshape(1, -1, 3)).reshape(v, res, res, res).prod(0)[None]
+                cams = [batch[k][:, :v].float() for k in ("K", "R", "t", "image_size")]
+                hull = carve(masks.float(), *cams, centers, footprint=True, fraction=HULL_BLEND_LEVEL).hull
             rec["views"][v] = {
                 "containment": float(with_p.prior_containment[0]),
                 "with": float(iou(with_p.volume.float(), gt, thresholds=(0.3,))[0, 0]),
