@@ -51,7 +51,11 @@ def silhouette_samples(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_siz
     """
     if masks.ndim != 4 or masks.shape[1] != 1:
         raise ValueError(f"masks must be (N, 1, h, w), got {tuple(masks.shape)}")
-    n = masks.shape[0]
+    return _sample(masks, _mask_coords(masks.shape[0], K, R, t, image_size, points))[:, 0]
+
+
+def _mask_coords(n: int, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, points: Tensor) -> Tensor:
+    """``grid_sample`` coordinates ``(N, P, 2)`` of the points' projections; points behind the camera sent outside."""
     if points.ndim != 3 or points.shape[-1] != 3 or n % points.shape[0]:
         raise ValueError(f"points must be (N or B, P, 3) with B dividing N = {n}, got {tuple(points.shape)}")
     if points.shape[0] != n:
@@ -60,9 +64,66 @@ def silhouette_samples(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_siz
     K, R, t, image_size, points = (x.to(dtype) for x in (K, R, t, image_size, points))
     uv, z = project_points(points, K, R, t)
     coords = 2.0 * uv / image_size[:, None, :] - 1.0
-    coords = torch.where((z > 0).unsqueeze(-1), coords, torch.full_like(coords, _OUTSIDE))
-    sampled = F.grid_sample(masks.to(dtype), coords.unsqueeze(1), mode="bilinear", padding_mode="zeros", align_corners=False)
-    return sampled[:, 0, 0]
+    return torch.where((z > 0).unsqueeze(-1), coords, torch.full_like(coords, _OUTSIDE))
+
+
+def _sample(masks: Tensor, coords: Tensor) -> Tensor:
+    """``(N, C, h, w)`` masks sampled bilinearly at ``coords`` ``(N, P, 2)`` → ``(N, C, P)``."""
+    return F.grid_sample(masks.to(coords.dtype), coords.unsqueeze(1), mode="bilinear", padding_mode="zeros", align_corners=False)[:, :, 0]
+
+
+def footprint_samples(
+    masks: Tensor,
+    K: Tensor,
+    R: Tensor,
+    t: Tensor,
+    image_size: Tensor,
+    points: Tensor,
+    center: Tensor,
+    voxel_size: Tensor,
+    fractions: tuple[float, ...] | list[float],
+) -> Tensor:
+    """:func:`silhouette_samples` of the silhouettes grown by each of ``fractions`` of a voxel's
+    footprint (:func:`dilate_to_footprint`; 0: as they are), with one projection of the points
+    and one sampling for all: ``(N, len(fractions), P)``.
+
+    The same values as sampling each grown silhouette on its own: growing by a larger
+    fraction starts from the silhouette grown by the next smaller one (square max filters
+    compose), so each further level costs only the difference of the radii.
+    """
+    if masks.ndim != 4 or masks.shape[1] != 1:
+        raise ValueError(f"masks must be (N, 1, h, w), got {tuple(masks.shape)}")
+    if not fractions or min(fractions) < 0:
+        raise ValueError(f"fractions must be one or more values >= 0, got {tuple(fractions)}")
+    coords = _mask_coords(masks.shape[0], K, R, t, image_size, points)
+    order = sorted(set(float(f) for f in fractions))
+    grown, current, radius = {}, masks, torch.zeros(masks.shape[0], dtype=torch.long, device=masks.device)
+    for f in order:
+        r = _footprint_radius(masks, K, R, t, image_size, center, voxel_size, f) if f > 0 else radius
+        current = _grow(current, r - radius)
+        grown[f], radius = current, r
+    return _sample(torch.cat([grown[float(f)] for f in fractions], dim=1), coords)
+
+
+def _footprint_radius(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, center: Tensor, voxel_size: Tensor, fraction: float) -> Tensor:
+    """Per-view radius ``(N,)`` in mask pixels of ``fraction`` of a voxel's footprint at the grid centre's depth (at most 32)."""
+    z = (R.float() @ center.float().unsqueeze(-1)).squeeze(-1)[:, 2] + t.float()[:, 2]
+    pixels = voxel_size.float() * K.float()[:, 0, 0].abs() / z.clamp_min(1e-6) * (masks.shape[-1] / image_size.float()[:, 0])
+    return torch.round(pixels * fraction).clamp(0, 32).long()
+
+
+def _grow(masks: Tensor, radius: Tensor) -> Tensor:
+    """Each view's ``(1, h, w)`` mask under a ``(2r + 1)²`` max filter, ``r = radius[view]``: as two 1-D
+    max filters (a square's maximum is the maximum over rows of the maxima over columns)."""
+    out = masks
+    for r in radius.unique().tolist():
+        if r > 0:
+            if out is masks:
+                out = masks.clone()
+            pick = (radius == r).nonzero()[:, 0]
+            rows = F.max_pool2d(masks[pick], (2 * r + 1, 1), stride=1, padding=(r, 0))
+            out[pick] = F.max_pool2d(rows, (1, 2 * r + 1), stride=1, padding=(0, r))
+    return out
 
 
 def dilate_to_footprint(
@@ -91,17 +152,8 @@ def dilate_to_footprint(
     """
     if fraction < 0:
         raise ValueError(f"fraction must be >= 0, got {fraction}")
-    n = masks.shape[0]
-    z = (R.float() @ center.float().unsqueeze(-1)).squeeze(-1)[:, 2] + t.float()[:, 2]
-    pixels = voxel_size.float() * K.float()[:, 0, 0].abs() / z.clamp_min(1e-6) * (masks.shape[-1] / image_size.float()[:, 0])
-    radius = torch.round(pixels * fraction).clamp(0, 32).long()
-    out = masks.clone()
-    for r in radius.unique().tolist():
-        if r > 0:
-            pick = (radius == r).nonzero()[:, 0]
-            out[pick] = F.max_pool2d(masks[pick], 2 * r + 1, stride=1, padding=r)
-    assert out.shape[0] == n
-    return out
+    out = _grow(masks, _footprint_radius(masks, K, R, t, image_size, center, voxel_size, fraction))
+    return out.clone() if out is masks else out
 
 
 @dataclass

@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from calib.hull import dilate_to_footprint, grid_center_and_voxel, silhouette_samples
+from calib.hull import footprint_samples, grid_center_and_voxel
 from lsm_fusion.gru import ConvGRU3d
 from lsm_fusion.unet2d import build_image_encoder
 from lsm_fusion.unet3d import UNet3d, conv3d_bn_relu
@@ -112,6 +112,13 @@ class LSMConfig:
             containment (the fraction of its mass inside the visual hull; needs ``hull_input``):
             a prior that fits the silhouettes well is one of an object like those Pix2Vox++
             learnt; 0: wherever the prior is used.
+        prior_views: the prior is Pix2Vox++'s reconstruction from at most this many of the views,
+            evenly spaced in their order (:func:`p2v.routes.prior_view_indices`; 0: all of them),
+            where it is computed for this model alone (``p2v eval``, the benchmarks). Pix2Vox++
+            costs about as much per view as the calibrated model does, and the prior's share of
+            the output shrinks with the views: from 3 of 8 views IoU moves by at most 0.001.
+            Where the uncalibrated result is computed anyway (``p2v compare``, ``--poses
+            shape``), that result, from all views, is the prior.
     """
 
     encoder: str = "unet"
@@ -134,6 +141,7 @@ class LSMConfig:
     prior_blend_containment: float = 0.0
     hull_blend: tuple[float, ...] = ()
     hull_blend_level: float = 0.25
+    prior_views: int = 0
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -159,6 +167,9 @@ class LSMConfig:
         self._fractions("hull_blend", "hull_blend weights", self.needs_masks, "silhouette_input or hull_input (the model takes masks)")
         if not 0.0 <= self.hull_blend_level <= 1.0:
             raise ValueError(f"hull_blend_level must be in [0, 1], got {self.hull_blend_level}")
+        if int(self.prior_views) != self.prior_views or self.prior_views < 0 or (self.prior_views and not self.prior_input):
+            raise ValueError(f"prior_views must be a whole number >= 0 (0: all views), and needs prior_input; got {self.prior_views}")
+        object.__setattr__(self, "prior_views", int(self.prior_views))
 
     def _fractions(self, name: str, what: str, allowed: bool, needs: str) -> None:
         """Store field ``name`` as a tuple of floats, each in [0, 1], non-empty only where ``allowed``."""
@@ -437,20 +448,17 @@ class LSMFusionNet(nn.Module):
         if cfg.needs_masks:
             res = cfg.resolution
             plain = masks.flatten(0, 1).float()
-            footprint = grid_center_and_voxel(centers, v)
-            points = centers.reshape(b, -1, 3)
-
-            def sample(fraction: float) -> Tensor:
-                flat = dilate_to_footprint(plain, Kf, Rf, tf, sizef, *footprint, fraction=fraction) if fraction > 0 else plain
-                return silhouette_samples(flat, Kf, Rf, tf, sizef, points).reshape(b * v, res, res, res)
-
             main = 0.5 if cfg.hull_footprint else 0.0
-            samples = sample(main)
+            blend = (cfg.hull_blend_level,) if cfg.hull_blend_weight(v) > 0 else ()
+            fractions = list(dict.fromkeys((main, *cfg.hull_levels, *blend)))  # each sampling once, one projection for all
+            at = footprint_samples(
+                plain, Kf, Rf, tf, sizef, centers.reshape(b, -1, 3), *grid_center_and_voxel(centers, v), fractions=fractions
+            ).reshape(b * v, len(fractions), res, res, res)
+            samples = at[:, fractions.index(main)]
             if cfg.hull_levels:
-                levels = torch.stack([sample(f) for f in cfg.hull_levels], dim=1)
-            if cfg.hull_blend_weight(v) > 0:
-                f = cfg.hull_blend_level
-                carved = samples if f == main else levels[:, cfg.hull_levels.index(f)] if f in cfg.hull_levels else sample(f)
+                levels = at[:, [fractions.index(f) for f in cfg.hull_levels]]
+            if blend:
+                carved = at[:, fractions.index(cfg.hull_blend_level)]
             if cfg.silhouette_input:
                 per_view = [samples.unsqueeze(1)] + ([levels] if levels is not None else [])
                 grids = torch.cat([grids] + [x.to(grids.dtype) for x in per_view], dim=1)

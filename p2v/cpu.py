@@ -18,7 +18,7 @@ through :func:`choices` and :func:`use_bf16`:
   on blocks of 8 channels: a 9 -> 16 convolution costs less than a 9 -> 10 one); 1: no padding;
 * ``compile_inference``: whether ``torch.compile`` pays for one reconstruction (it does not
   anywhere measured: tens of seconds of compilation per view count);
-* ``int8_encoder_inference``: Pix2Vox++'s image encoder in int8 (:mod:`p2v.models.quantized`,
+* ``int8_encoder_inference``: the image encoder in int8 (Pix2Vox++'s, the calibrated route's ResNet stem; :mod:`p2v.models.quantized`,
   fbgemm), where neither bf16 nor more fp32 FLOPs are to be had.
 
 Overrides: ``precision`` arguments (``"auto"``, ``"fp32"``, ``"bf16"``, ``"int8"`` (inference:

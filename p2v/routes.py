@@ -126,10 +126,13 @@ class UncalibratedPrior:
         self.net = inference_model(net, self.device)
 
     @torch.no_grad()
-    def __call__(self, images: torch.Tensor) -> torch.Tensor:
-        """``images`` ``(B, V, 3, S, S)`` → ``(B, R, R, R)`` float32 occupancy probabilities from all ``V`` views."""
+    def __call__(self, images: torch.Tensor, max_views: int = 0) -> torch.Tensor:
+        """``images`` ``(B, V, 3, S, S)`` → ``(B, R, R, R)`` float32 occupancy probabilities from all ``V``
+        views, or from ``max_views`` of them (:func:`prior_view_indices`; 0: all)."""
         from p2v.models.inference import inference_autocast
 
+        if 0 < max_views < images.shape[1]:
+            images = images[:, prior_view_indices(images.shape[1], max_views)]
         b, v = images.shape[:2]
         with inference_autocast(self.net, self.device):
             coarse, context = self.net.encode_decode(images.flatten(0, 1).to(self.device, torch.float32))
@@ -137,10 +140,21 @@ class UncalibratedPrior:
         return out.volume.float().reshape(b, *out.volume.shape[-3:])
 
 
-def add_prior(batch: dict[str, Any], prior: UncalibratedPrior, views: int, dropout: float = 0.0, generator: torch.Generator | None = None) -> dict[str, Any]:
-    """``batch`` with ``"prior"``: ``prior`` of its first ``views`` views, replaced by 0.5 ("no opinion",
-    what the model sees without a prior) for a random ``dropout`` fraction of the samples."""
-    p = prior(batch["images"][:, :views]).to(batch["images"].device)
+def prior_view_indices(views: int, max_views: int) -> list[int]:
+    """The ``max_views`` of ``views`` views (in their order) that the prior is computed from: evenly
+    spaced from the first (``round(i·V/k)``), all of them when ``max_views`` is 0 or at least ``views``."""
+    if max_views <= 0 or max_views >= views:
+        return list(range(views))
+    return [int(round(i * views / max_views)) for i in range(max_views)]
+
+
+def add_prior(
+    batch: dict[str, Any], prior: UncalibratedPrior, views: int, dropout: float = 0.0, generator: torch.Generator | None = None, max_views: int = 0
+) -> dict[str, Any]:
+    """``batch`` with ``"prior"``: ``prior`` of its first ``views`` views (at most ``max_views`` of them,
+    :func:`prior_view_indices`), replaced by 0.5 ("no opinion", what the model sees without a prior)
+    for a random ``dropout`` fraction of the samples."""
+    p = prior(batch["images"][:, :views], max_views).to(batch["images"].device)
     if dropout > 0:
         drop = torch.rand(p.shape[0], generator=generator) < dropout
         p = torch.where(drop.to(p.device).view(-1, 1, 1, 1), torch.full_like(p, 0.5), p)
@@ -169,7 +183,8 @@ class PriorRoute:
 
     def forward(self, model: nn.Module, batch: dict[str, Any], views: int, with_loss: bool = False) -> RouteOutput:
         if batch.get("prior") is None:
-            batch = add_prior(batch, self.prior, views, self.dropout if with_loss else 0.0)
+            cfg = getattr(getattr(model, "module", model), "config", None)  # DDP wraps the model
+            batch = add_prior(batch, self.prior, views, self.dropout if with_loss else 0.0, max_views=getattr(cfg, "prior_views", 0))
             if "yaw" in batch:
                 from lsm_fusion.augment import rotate_voxels_yaw
 

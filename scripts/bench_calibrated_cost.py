@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             if getattr(cfg, "needs_masks", False):
                 extra["masks"] = masks
             if getattr(cfg, "prior_input", False):
-                extra["prior"] = prior(images)
+                extra["prior"] = prior(images, cfg.prior_views)
             with inference_autocast(net, "cpu"):
                 net(images, cams.K[None].float(), cams.R[None].float(), cams.t[None].float(), cams.size[None].float(),
                     torch.full((1, 3), -0.5), torch.ones(1), **extra)

@@ -72,7 +72,7 @@ def measure(model, prior, root: str, split: str, views: list[int], max_per_categ
             args = [batch[k][:, :v] for k in ("images", "K", "R", "t", "image_size")] + [batch["grid_translate"], batch["grid_scale"]]
             masks = batch["masks"][:, :v]
             with torch.inference_mode():
-                p = prior(batch["images"][:, :v])
+                p = prior(batch["images"][:, :v], model.config.prior_views)
                 with_p = model(*args, masks=masks, prior=p)
                 without = model(*args, masks=masks, prior=None)
                 # the visual hull carved at HULL_BLEND_LEVEL of a voxel's footprint (LSMConfig.hull_blend_level)

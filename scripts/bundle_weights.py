@@ -28,6 +28,7 @@ def main() -> None:
     ap.add_argument("--prior-blend-containment", type=float, default=None, help="calibrated: LSMConfig.prior_blend_containment (scripts/bench_prior_gate.py chooses it)")
     ap.add_argument("--hull-blend", type=float, nargs="+", default=None, metavar="W", help="calibrated: LSMConfig.hull_blend, the visual hull's weight in the output at 1, 2, … views (scripts/bench_prior_gate.py chooses it)")
     ap.add_argument("--hull-blend-level", type=float, default=None, help="calibrated: LSMConfig.hull_blend_level (default 0.25, what scripts/bench_prior_gate.py measures)")
+    ap.add_argument("--prior-views", type=int, default=None, help="calibrated: LSMConfig.prior_views, the most views the prior is computed from where it is computed for the model alone (0: all)")
     args = ap.parse_args()
 
     from p2v.checkpoint import BUNDLED, WEIGHTS_DIR, load_checkpoint, save_checkpoint
@@ -42,6 +43,7 @@ def main() -> None:
         "prior_blend_containment": args.prior_blend_containment,
         "hull_blend": tuple_or_none(args.hull_blend),
         "hull_blend_level": args.hull_blend_level,
+        "prior_views": args.prior_views,
     }
     if any(v is not None for v in changes.values()):
         import dataclasses
@@ -69,12 +71,14 @@ def main() -> None:
         "curve": meta.get("curve", []),
         "best_val_iou": meta.get("best_val_iou"),
     }
-    if args.route == "uncalibrated" and hasattr(model.encoder, "backbone"):
-        # the int8 encoder's activation ranges for these weights (scripts/calibrate_int8.py)
-        from p2v.models import quantized
+    from p2v.models import quantized
 
+    if quantized.has_int8_form(getattr(model, "encoder", None)):
+        # the int8 encoder's activation ranges for these weights (scripts/calibrate_int8.py); the
+        # calibrated route's encoder takes the silhouettes too
         model.encoder.__dict__.pop("int8_scales", None)
-        out["int8_encoder"] = {"calibration": "the bundled example objects, 24 views", "scales": quantized.calibrate(model.encoder, quantized.example_images())}
+        images = quantized.example_images(8, quantized.input_channels(model.encoder))
+        out["int8_encoder"] = {"calibration": "the bundled example objects, 24 views", "scales": quantized.calibrate(model.encoder, images)}
     stem = WEIGHTS_DIR / BUNDLED[args.route]
     save_checkpoint(stem, model, out, dtype=torch.float16)
     size = stem.with_suffix(".safetensors").stat().st_size

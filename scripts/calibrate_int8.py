@@ -1,4 +1,4 @@
-"""Measure the int8 encoder's activation ranges of a Pix2Vox++ checkpoint and store them in it.
+"""Measure the int8 encoder's activation ranges of a checkpoint (either route) and store them in it.
 
 Static int8 quantization (:mod:`p2v.models.quantized`) needs the range of every activation
 of the image encoder. This measures them once, on the bundled example's views or on
@@ -8,6 +8,10 @@ encoder without a calibration pass. It then reports, on the same images, how far
 features are from the float ones.
 
     python scripts/calibrate_int8.py --checkpoint p2v/weights/pix2voxpp-F-32
+    python scripts/calibrate_int8.py --route calibrated   # the bundled LSM-Ctx-Fusion's ResNet stem
+
+The calibrated route's encoder takes the silhouette as a fourth channel where its checkpoint
+says so; it is calibrated on the same views with their masks.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from pathlib import Path
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", default=None, help="uncalibrated checkpoint stem (default: the bundled one)")
+    ap.add_argument("--checkpoint", default=None, help="checkpoint stem (default: the route's bundled one)")
+    ap.add_argument("--route", choices=("uncalibrated", "calibrated"), default="uncalibrated", help="whose bundled checkpoint is the default")
     ap.add_argument("--data", default=None, help="ROOT[:SPLIT] whose views calibrate (default: the bundled example objects)")
     ap.add_argument("--views", type=int, default=8, help="views per object")
     ap.add_argument("--max-objects", type=int, default=64)
@@ -34,24 +39,26 @@ def main(argv: list[str] | None = None) -> int:
     from p2v.models import quantized as Q
 
     try:
-        stem = resolve_model(args.checkpoint, "uncalibrated")
+        stem = resolve_model(args.checkpoint, args.route)
         net, meta = load_checkpoint(stem)
     except P2VError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if not hasattr(net, "encoder") or not hasattr(net.encoder, "backbone"):
-        print(f"error: {stem}: not a Pix2Vox++ checkpoint", file=sys.stderr)
+    if not Q.has_int8_form(getattr(net, "encoder", None)):
+        print(f"error: {stem}: its image encoder has no int8 form (Pix2Vox++'s or the calibrated route's ResNet stem)", file=sys.stderr)
         return 2
+    channels = Q.input_channels(net.encoder)
     if args.data:
         from p2v.data.augment import Preprocess
         from p2v.data.r2n2 import R2N2Dataset
 
         root, _, split = args.data.rpartition(":") if ":" in args.data else (args.data, "", "test")
         ds = R2N2Dataset(root, split=split, n_views=args.views, preprocess=Preprocess(train=False), random_views=False)
-        images = torch.cat([ds[i]["images"] for i in range(min(len(ds), args.max_objects))])
+        items = [ds[i] for i in range(min(len(ds), args.max_objects))]
+        images = torch.cat([torch.cat([it["images"]] + ([2.0 * it["masks"].float() - 1.0] if channels == 4 else []), dim=1) for it in items])
         source = f"{Path(root).name}:{split}, {len(images)} views"
     else:
-        images = Q.example_images(args.views)
+        images = Q.example_images(args.views, channels)
         source = f"the bundled example objects, {len(images)} views"
     torch.manual_seed(0)
     net.encoder.__dict__.pop("int8_scales", None)  # measure afresh

@@ -127,7 +127,7 @@ def test_prior_is_optional_and_absent_means_one_half():
 class _FixedPrior:
     """A stand-in for UncalibratedPrior: a fixed, asymmetric volume (a block in the +x, +z corner)."""
 
-    def __call__(self, images):
+    def __call__(self, images, max_views=0):
         p = torch.zeros(images.shape[0], 32, 32, 32)
         p[:, 20:, 10:20, 24:] = 1.0
         return p
@@ -155,6 +155,32 @@ def test_prior_route_drops_and_rotates_the_prior():
     route.forward(model, {**b, "yaw": yaw}, 2, with_loss=False)
     expected = rotate_voxels_yaw(_FixedPrior()(b["images"]), yaw, quarter_turns=True)
     assert torch.equal(seen["prior"], expected) and not torch.equal(seen["prior"][1], seen["prior"][0])
+
+
+def test_prior_views_computes_the_prior_from_evenly_spaced_views(monkeypatch):
+    """``prior_views``: the prior of a model that takes one comes from at most that many views, evenly
+    spaced, wherever it is computed for the model alone (PriorRoute: p2v eval, the benchmarks)."""
+    from p2v.routes import UncalibratedPrior, prior_view_indices
+
+    assert prior_view_indices(8, 3) == [0, 3, 5] and prior_view_indices(4, 2) == [0, 2]
+    assert prior_view_indices(3, 0) == prior_view_indices(3, 3) == prior_view_indices(3, 5) == [0, 1, 2]
+    for bad in (dict(prior_views=2), dict(prior_input=True, prior_views=-1), dict(prior_input=True, prior_views=1.5)):
+        with pytest.raises(ValueError, match="prior_views"):
+            LSMConfig(**SMALL, **bad)
+    cfg = LSMConfig(**SMALL, prior_input=True, prior_views=2)
+    assert LSMConfig.from_dict(cfg.to_dict()).prior_views == 2
+    seen, got = [], {}
+    prior = UncalibratedPrior()
+    monkeypatch.setattr(prior.net, "encode_decode", lambda x, _f=prior.net.encode_decode: (seen.append(x.clone()), _f(x))[1])
+
+    class Spy(CalibratedRoute):  # the model itself is not run: the prior is what is tested
+        def forward(self, model, batch, views, with_loss=False):
+            got["prior"] = batch["prior"]
+
+    images = torch.randn(1, 5, 3, 224, 224)
+    PriorRoute(Spy(), prior).forward(LSMFusionNet(cfg).eval(), {"images": images}, 5)
+    assert len(seen) == 1 and torch.equal(seen[0], images[0, [0, 2]])
+    assert torch.equal(got["prior"], prior(images[:, [0, 2]])) and got["prior"].shape == (1, 32, 32, 32)
 
 
 def test_soft_hull_of_true_silhouettes_contains_the_object():
@@ -360,6 +386,31 @@ def test_hull_levels_sample_between_the_centre_and_the_touching_hull():
     with pytest.raises(ValueError, match="hull_levels"):
         LSMConfig(**SMALL, hull_input=True, hull_levels=(1.5,))
     assert LSMConfig.from_dict(LSMConfig(**SMALL, hull_input=True, hull_levels=(0, 0.25)).to_dict()).hull_levels == (0.0, 0.25)
+
+
+def test_footprint_samples_are_each_grown_silhouette_sampled_on_its_own():
+    """One projection and one sampling for all levels, the larger growths from the smaller ones with
+    separable max filters: the very values of a square max filter per level and per view, then
+    :func:`silhouette_samples`, in the order asked (repeats included)."""
+    from calib.hull import _footprint_radius, footprint_samples, grid_center_and_voxel, silhouette_samples
+
+    b = _batch(b=1, v=4, size=224)
+    g = torch.Generator().manual_seed(0)
+    masks = (torch.nn.functional.avg_pool2d(torch.rand(4, 1, 224, 224, generator=g), 9, 1, 4) > 0.52).float()
+    centers = grid_centers(b["grid_translate"], b["grid_scale"], 32)
+    cams = (b["K"][0], b["R"][0], b["t"][0], b["image_size"][0])
+    foot = grid_center_and_voxel(centers, 4)
+    points = centers.reshape(1, -1, 3)
+    fractions = (0.5, 0.0, 0.25, 0.5)
+    got = footprint_samples(masks, *cams, points, *foot, fractions=fractions)
+    assert got.shape == (4, 4, 32**3)
+    for i, f in enumerate(fractions):
+        radius = _footprint_radius(masks, *cams, *foot, f)
+        assert f == 0 or int(radius.max()) > 0
+        grown = torch.stack([torch.nn.functional.max_pool2d(m, 2 * int(r) + 1, stride=1, padding=int(r)) for m, r in zip(masks, radius)])
+        torch.testing.assert_close(got[:, i], silhouette_samples(grown, *cams, points), atol=0, rtol=0)
+    with pytest.raises(ValueError, match="fractions"):
+        footprint_samples(masks, *cams, points, *foot, fractions=())
 
 
 def test_hull_blend_averages_the_hull_in_where_the_prior_is_not():

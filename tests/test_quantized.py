@@ -92,14 +92,50 @@ def test_int8_is_chosen_per_cpu_kind_and_by_precision(monkeypatch):
     assert use_int8("cpu")
 
 
-def test_lsm_has_no_int8_form_and_stays_float(monkeypatch):
+def test_lsm_resnet_stem_has_an_int8_form_and_the_unet_none(monkeypatch):
+    """The calibrated route's ResNet stem (RGB + silhouette in): its quantizable form is the stem before the
+    upsampling, its int8 form close to it; LSM's U-Net encoder has none and stays float."""
     from lsm_fusion import LSMConfig, LSMFusionNet
     from p2v.models.inference import has_int8_form, inference_model
 
-    net = LSMFusionNet(LSMConfig(encoder="resnet", feature_channels=8, grid_channels=8, unet3d_channels=(8, 16), image_size=64)).eval()
+    torch.manual_seed(0)
+    cfg = dict(feature_channels=8, grid_channels=8, unet3d_channels=(8, 16), image_size=64, silhouette_input=True)
+    net = LSMFusionNet(LSMConfig(encoder="resnet", **cfg)).eval()
+    assert has_int8_form(net) and Q.input_channels(net.encoder) == 4
+    x = torch.cat([torch.randn(3, 3, 64, 64), torch.sign(torch.randn(3, 1, 64, 64))], dim=1)
+    with torch.no_grad():
+        ref = net.encoder(x)
+        torch.testing.assert_close(torch.nn.functional.interpolate(Q.quantizable(net.encoder)(x), size=(32, 32), mode="bilinear"), ref, atol=1e-4, rtol=1e-4)
+        q = Q.int8_encoder(net.encoder, images=x)(x)
+    assert q.shape == ref.shape == (3, 8, 32, 32) and float((q - ref).norm() / ref.norm()) < 0.1
     monkeypatch.setenv("P2V_PRECISION", "int8")
-    assert not has_int8_form(net)
-    assert not inference_model(net, "cpu").p2v_inference.get("int8_encoder")
+    assert inference_model(net, "cpu").p2v_inference.get("int8_encoder")
+    unet = LSMFusionNet(LSMConfig(encoder="unet", **cfg)).eval()
+    assert not has_int8_form(unet) and not inference_model(unet, "cpu").p2v_inference.get("int8_encoder")
+    with pytest.raises(TypeError, match="no int8 form"):
+        Q.quantizable(unet.encoder)
+
+
+def test_bundled_calibrated_checkpoint_carries_its_scales_and_stays_within_noise(monkeypatch):
+    """The bundled LSM-Ctx-Fusion stores its stem's int8 ranges; the int8 fast path reconstructs the
+    example object (8 views, its cameras and masks) as the fp32 one does, up to quantization noise."""
+    from p2v.checkpoint import load_checkpoint, resolve_model
+    from p2v.data.augment import Preprocess
+    from p2v.data.r2n2 import R2N2Dataset, collate
+    from p2v.models.inference import inference_model
+
+    net = load_checkpoint(resolve_model(None, "calibrated"))[0]
+    assert len(net.encoder.int8_scales) == 9
+    monkeypatch.delenv("P2V_PRECISION", raising=False)
+    monkeypatch.setenv("P2V_CPU_KIND", "avx2")
+    fast = inference_model(net, "cpu")
+    assert isinstance(fast.encoder, Q.Int8Encoder)
+    exact = inference_model(net, "cpu", bf16="fp32")
+    b = collate([R2N2Dataset(Q.CALIBRATION_ROOT, split="test", n_views=8, preprocess=Preprocess(train=False), random_views=False)[0]])
+    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    with torch.inference_mode():
+        p, q = (m(*args, masks=b["masks"]).volume for m in (fast, exact))
+    assert float(((p >= 0.3) == (q >= 0.3)).float().mean()) > 0.99
 
 
 def _script(name: str):
@@ -123,5 +159,11 @@ def test_calibrate_script_writes_the_scales_into_the_checkpoint(tmp_path, capsys
     stored = json.loads(stem.with_suffix(".json").read_text())["int8_encoder"]
     assert len(stored["scales"]) == 18 and stored["relative_error"] < 0.05 and "6 views" in stored["calibration"]
     assert script.main(["--checkpoint", str(tmp_path / "missing")]) == 2
+    lsm = tmp_path / "lsm-ctx-fusion-32"
+    for suffix in (".json", ".safetensors"):
+        shutil.copy(ROOT / "p2v" / "weights" / f"lsm-ctx-fusion-32{suffix}", lsm.with_suffix(suffix))
+    assert script.main(["--checkpoint", str(lsm), "--route", "calibrated", "--views", "2"]) == 0
+    stored = json.loads(lsm.with_suffix(".json").read_text())["int8_encoder"]
+    assert len(stored["scales"]) == 9 and stored["relative_error"] < 0.08
     err = capsys.readouterr().err
     assert err.startswith("error:") and "Traceback" not in err

@@ -30,9 +30,10 @@ Nothing here changes what a trained network computes beyond rounding; it changes
 * :func:`pool_before_relu` swaps every ReLU that is directly followed by a max pooling (the
   ResNet stem, the encoder's pooled blocks): ``maxpool(relu(x)) == relu(maxpool(x))``
   exactly, and the ReLU then touches a quarter of the values.
-* :func:`inference_model` also puts Pix2Vox++'s image encoder in int8 where that pays
-  (:mod:`p2v.models.quantized`; ``p2v.cpu``'s ``int8_encoder_inference``) and the checkpoint
-  carries the int8 activation ranges (``scripts/calibrate_int8.py``; the bundled one does), or
+* :func:`inference_model` also puts the image encoder (Pix2Vox++'s, or the calibrated route's
+  ResNet stem) in int8 where that pays (:mod:`p2v.models.quantized`; ``p2v.cpu``'s
+  ``int8_encoder_inference``) and the checkpoint carries the int8 activation ranges
+  (``scripts/calibrate_int8.py``; the bundled ones do), or
   wherever ``int8`` is forced;
 * :func:`prepare_for_inference` does all of it plus channels-last, in place;
   :func:`inference_model` makes such a copy with this CPU's choices (:mod:`p2v.cpu`: which
@@ -523,10 +524,11 @@ def inference_model(
 
 
 def has_int8_form(model: nn.Module) -> bool:
-    """Whether ``model`` has an image encoder that :mod:`p2v.models.quantized` can put in int8 (Pix2Vox++'s)."""
-    from p2v.models.encoder import Encoder
+    """Whether ``model`` has an image encoder that :mod:`p2v.models.quantized` can put in int8 (Pix2Vox++'s,
+    or the calibrated route's ResNet stem)."""
+    from p2v.models import quantized
 
-    return isinstance(getattr(model, "encoder", None), Encoder)
+    return quantized.has_int8_form(getattr(model, "encoder", None))
 
 
 def has_int8_scales(model: nn.Module) -> bool:

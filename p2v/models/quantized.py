@@ -1,4 +1,4 @@
-"""Int8 image encoder: Pix2Vox++'s encoder in 8-bit integers, for CPUs where int8 pays and bf16 does not.
+"""Int8 image encoders: Pix2Vox++'s encoder (and the calibrated route's ResNet stem) in 8-bit integers, for CPUs where int8 pays and bf16 does not.
 
 On an AVX2 CPU without AVX-512/AMX, bf16 is emulated (6× slower than fp32 in inference) and
 the fp32 fast path is bound by the encoder's FLOPs (docs/performance.md). fbgemm's int8
@@ -14,7 +14,11 @@ weights per output channel (symmetric int8), activations per tensor (unsigned, 7
 range fbgemm's AVX2 kernels accumulate without overflow), residual additions as int8
 ``add_relu``; max pooling works on the int8 values as they are. The input is quantized once
 and the 7×7 feature map dequantized at the end, so the decoder and everything after it run as
-before.
+before. The calibrated route's :class:`~lsm_fusion.unet2d.ResNetStem` (``conv1 … layer1`` and its
+1×1 projection; RGB and the silhouette in) is quantized the same way, its 2× bilinear upsampling
+left in float: 1.4× faster on AVX2 (2 cores: 9.0 → 6.5 ms per view at 1 view, 67 → 49 ms at 8),
+IoU@0.3 within ±0.0005 of fp32 (39 objects of the categories and 15 of the held-out ones at
+1 / 4 / 8 views).
 
 Static quantization needs each activation's range. :func:`calibrate` measures them on images
 (HistogramObserver: the range that minimises the quantization error, not the raw min/max)
@@ -40,6 +44,7 @@ from collections import OrderedDict
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.ao.nn import intrinsic as nni
 from torch.ao.nn.quantized import FloatFunctional
@@ -105,19 +110,43 @@ def _conv_block(seq: nn.Sequential) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def has_int8_form(encoder: nn.Module) -> bool:
+    """Whether :func:`quantizable` takes ``encoder``: Pix2Vox++'s :class:`~p2v.models.encoder.Encoder` or the
+    calibrated route's :class:`~lsm_fusion.unet2d.ResNetStem`."""
+    from lsm_fusion.unet2d import ResNetStem
+    from p2v.models.encoder import Encoder
+
+    return isinstance(encoder, (Encoder, ResNetStem))
+
+
 def quantizable(encoder: nn.Module) -> nn.Sequential:
     """A float copy of ``encoder`` (eval) in the form eager quantization takes: fused convolutions,
     quantizable residual additions, a quant stub in front and a dequant stub behind. Computes
-    what ``encoder`` computes (up to rounding)."""
+    what ``encoder`` computes (up to rounding; for a ``ResNetStem``, before its 2× upsampling,
+    which :class:`Int8Encoder` does in float)."""
+    from lsm_fusion.unet2d import ResNetStem
+
     if encoder.training:
         raise ValueError("quantize an encoder in eval mode (its BatchNorm statistics are folded)")
+    if not has_int8_form(encoder):
+        raise TypeError(f"no int8 form for {type(encoder).__name__}")
     bb = encoder.backbone
     parts: list[tuple[str, nn.Module]] = [("quant", QuantStub()), ("stem", _conv(bb.conv1, bb.bn1, True)), ("maxpool", bb.maxpool)]
-    for stage in ("layer1", "layer2"):
-        parts += [(f"{stage}_{i}", _Residual(block)) for i, block in enumerate(getattr(bb, stage))]
-    parts += [(name, _conv_block(getattr(encoder, name))) for name in ("layer1", "layer2", "layer3")]
+    if isinstance(encoder, ResNetStem):
+        # conv1 … layer1 of ResNet-18, then the 1×1 projection to the feature channels
+        parts += [(f"layer1_{i}", _Residual(block)) for i, block in enumerate(bb.layer1)]
+        parts.append(("project", copy.deepcopy(encoder.project)))
+    else:
+        for stage in ("layer1", "layer2"):
+            parts += [(f"{stage}_{i}", _Residual(block)) for i, block in enumerate(getattr(bb, stage))]
+        parts += [(name, _conv_block(getattr(encoder, name))) for name in ("layer1", "layer2", "layer3")]
     parts.append(("dequant", DeQuantStub()))
     return nn.Sequential(OrderedDict(parts))
+
+
+def input_channels(encoder: nn.Module) -> int:
+    """Channels of the images ``encoder`` takes: 3 (RGB) or 4 (RGB + silhouette)."""
+    return int(encoder.backbone.conv1.in_channels)
 
 
 def _observed(encoder: nn.Module, qconfig: QConfig) -> nn.Sequential:
@@ -149,32 +178,40 @@ def calibrate(encoder: nn.Module, images: Tensor) -> dict[str, list[float]]:
 
 
 class Int8Encoder(nn.Module):
-    """An int8 :class:`~p2v.models.encoder.Encoder`: float images in, float features out (NCHW, contiguous)."""
+    """An int8 image encoder: float images in, float features out (NCHW, contiguous). ``upsample``: the
+    features bilinearly to half the image size, as :class:`~lsm_fusion.unet2d.ResNetStem` ends."""
 
-    def __init__(self, quantized: nn.Module, out_channels: int):
+    def __init__(self, quantized: nn.Module, out_channels: int, upsample: bool = False):
         super().__init__()
         self.quantized = quantized
         self.out_channels = out_channels
+        self.upsample = upsample
 
     def forward(self, images: Tensor) -> Tensor:
         with _quiet():
-            return self.quantized(images.float().contiguous()).contiguous()
+            x = self.quantized(images.float().contiguous())
+        if self.upsample:
+            x = F.interpolate(x, size=(images.shape[-2] // 2, images.shape[-1] // 2), mode="bilinear", align_corners=False)
+        return x.contiguous()
 
 
 @torch.no_grad()
 def int8_encoder(encoder: nn.Module, scales: dict[str, list[float]] | None = None, images: Tensor | None = None) -> Int8Encoder:
     """``encoder`` in int8, from stored ``scales`` (:func:`calibrate`; default ``encoder.int8_scales``),
-    else calibrated on ``images`` (default: :func:`example_images`)."""
+    else calibrated on ``images`` (default: :func:`example_images`, with the silhouettes where the
+    encoder takes them)."""
+    from lsm_fusion.unet2d import ResNetStem
+
     scales = scales if scales is not None else getattr(encoder, "int8_scales", None)
     if scales is None:
         # A checkpoint without stored ranges: measured here (0.8 s on 2 AVX2 cores for the 6
         # example views; the features then differ from fp32 by 1.8 %, as with the 24 stored
         # from), and kept on the encoder for the next build.
-        scales = calibrate(encoder, example_images(2) if images is None else images)
+        scales = calibrate(encoder, example_images(2, input_channels(encoder)) if images is None else images)
         encoder.int8_scales = scales
     with _quiet():
         obs = _observed(encoder, PLACEHOLDER_QCONFIG)
-        obs(torch.zeros(1, 3, 64, 64))  # every observer needs a value; the scales are replaced below
+        obs(torch.zeros(1, input_channels(encoder), 64, 64))  # every observer needs a value; the scales are replaced below
         q = convert(obs, inplace=False)
     found = dict(_quantized_modules(q))
     if set(found) != set(scales):
@@ -186,13 +223,20 @@ def int8_encoder(encoder: nn.Module, scales: dict[str, list[float]] | None = Non
             m.zero_point.fill_(int(zero_point))
         else:
             m.scale, m.zero_point = float(scale), int(zero_point)
-    return Int8Encoder(q.eval(), int(encoder.out_channels))
+    return Int8Encoder(q.eval(), int(encoder.out_channels), upsample=isinstance(encoder, ResNetStem))
 
 
-def example_images(views: int = 8) -> Tensor:
-    """``(N, 3, 224, 224)``: the bundled example objects' first ``views`` views, preprocessed as for inference."""
+def example_images(views: int = 8, channels: int = 3) -> Tensor:
+    """``(N, channels, 224, 224)``: the bundled example objects' first ``views`` views, preprocessed as for
+    inference; ``channels=4``: with the silhouette after RGB, as the calibrated route's encoder takes it
+    (``2·mask − 1``)."""
     from p2v.data.augment import Preprocess
     from p2v.data.r2n2 import R2N2Dataset
 
+    if channels not in (3, 4):
+        raise ValueError(f"channels must be 3 (RGB) or 4 (RGB + silhouette), got {channels}")
     ds = R2N2Dataset(CALIBRATION_ROOT, split="test", n_views=views, preprocess=Preprocess(train=False), random_views=False)
-    return torch.cat([ds[i]["images"] for i in range(len(ds))])
+    items = [ds[i] for i in range(len(ds))]
+    if channels == 3:
+        return torch.cat([it["images"] for it in items])
+    return torch.cat([torch.cat([it["images"], 2.0 * it["masks"].float() - 1.0], dim=1) for it in items])
