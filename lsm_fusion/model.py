@@ -112,6 +112,14 @@ class LSMConfig:
             containment (the fraction of its mass inside the visual hull; needs ``hull_input``):
             a prior that fits the silhouettes well is one of an object like those Pix2Vox++
             learnt; 0: wherever the prior is used.
+        hull_clip: with masks: per view count, the weight ``c`` of the visual hull as a factor of the
+            output, ``output·(1 − c + c·hull)``, the last step (after both averages), for every
+            sample; ``hull`` is the product over views of the main silhouette samples (with
+            ``hull_footprint`` the touching hull, which contains the voxelised object where
+            masks and cameras are right). Takes out what no silhouette allows: the prior's mass
+            outside them above all (at one and two views, where the prior's weight is high).
+            ``()`` (the default): none. An inference choice, chosen last by
+            ``scripts/bench_prior_gate.py``; a factor, so it commutes with both averages.
         prior_views: the prior is Pix2Vox++'s reconstruction from at most this many of the views,
             evenly spaced in their order (:func:`p2v.routes.prior_view_indices`; 0: all of them),
             where it is computed for this model alone (``p2v eval``, the benchmarks). Pix2Vox++
@@ -142,6 +150,7 @@ class LSMConfig:
     hull_blend: tuple[float, ...] = ()
     hull_blend_level: float = 0.25
     prior_views: int = 0
+    hull_clip: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -167,6 +176,7 @@ class LSMConfig:
         self._fractions("hull_blend", "hull_blend weights", self.needs_masks, "silhouette_input or hull_input (the model takes masks)")
         if not 0.0 <= self.hull_blend_level <= 1.0:
             raise ValueError(f"hull_blend_level must be in [0, 1], got {self.hull_blend_level}")
+        self._fractions("hull_clip", "hull_clip weights", self.needs_masks, "silhouette_input or hull_input (the model takes masks)")
         if int(self.prior_views) != self.prior_views or self.prior_views < 0 or (self.prior_views and not self.prior_input):
             raise ValueError(f"prior_views must be a whole number >= 0 (0: all views), and needs prior_input; got {self.prior_views}")
         object.__setattr__(self, "prior_views", int(self.prior_views))
@@ -188,6 +198,10 @@ class LSMConfig:
     def blend_weight(self, views: int) -> float:
         """The prior's weight in the output at ``views`` views (``prior_blend``; 0 without)."""
         return self._at_views(self.prior_blend, views)
+
+    def hull_clip_weight(self, views: int) -> float:
+        """``c`` of ``hull_clip`` for ``views`` views (0 without one)."""
+        return self._at_views(self.hull_clip, views)
 
     def hull_blend_weight(self, views: int) -> float:
         """The hull's weight in the output at ``views`` views (``hull_blend``; 0 without)."""
@@ -264,6 +278,8 @@ class LSMOutput:
             (``LSMConfig.prior_blend``); ``None`` where no weight applies.
         hull_blended: ``(B,)`` bool, whether each sample's output was averaged with the visual
             hull (``LSMConfig.hull_blend``); ``None`` where no weight applies.
+        hull_clip: the weight ``c`` of ``LSMConfig.hull_clip`` the output was multiplied with the hull
+            at (0: not).
     """
 
     logits: Tensor
@@ -273,6 +289,7 @@ class LSMOutput:
     prior_containment: Tensor | None = None
     prior_blended: Tensor | None = None
     hull_blended: Tensor | None = None
+    hull_clip: float = 0.0
 
 
 class LSMFusionNet(nn.Module):
@@ -382,10 +399,24 @@ class LSMFusionNet(nn.Module):
                 b, v = images.shape[:2]
                 hull_q = carved.reshape(b, v, *carved.shape[1:]).prod(dim=1).to(volume.dtype)
                 volume = torch.where(hull_blended.view(-1, 1, 1, 1), (1.0 - wh) * volume + wh * hull_q, volume)
-        if any(m is not None and bool(m.any()) for m in (blended, hull_blended)):
+        wc = cfg.hull_clip_weight(images.shape[1])
+        if wc > 0 and samples is not None:
+            b, v = images.shape[:2]
+            h = hull if hull is not None else samples.reshape(b, v, *samples.shape[1:]).prod(dim=1)
+            volume = volume * (1.0 - wc + wc * h.to(volume.dtype))
+        else:
+            wc = 0.0
+        if wc > 0 or any(m is not None and bool(m.any()) for m in (blended, hull_blended)):
             logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)  # the averaged output's logits
         return LSMOutput(
-            logits=logits, volume=volume, weights=weights, prior_used=used, prior_containment=containment, prior_blended=blended, hull_blended=hull_blended
+            logits=logits,
+            volume=volume,
+            weights=weights,
+            prior_used=used,
+            prior_containment=containment,
+            prior_blended=blended,
+            hull_blended=hull_blended,
+            hull_clip=float(wc),
         )
 
     def fused_grid(

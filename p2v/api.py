@@ -553,6 +553,8 @@ def reconstruct(
         report["prior"] = rec.info["prior"]
     if "hull_blend" in rec.info:  # averaged with the visual hull (LSMConfig.hull_blend)
         report["hull_blend"] = rec.info["hull_blend"]
+    if "hull_clip" in rec.info:  # multiplied with the visual hull (LSMConfig.hull_clip)
+        report["hull_clip"] = rec.info["hull_clip"]
     rec.report, rec.images, rec.names, rec.threshold = report, views.shown, names, threshold
     if rec.colmap_similarity is not None and rec.colmap_points is not None and len(rec.colmap_points):
         _sparse_point_fit(rec)

@@ -219,6 +219,9 @@ def reconstruct_calibrated(
     if getattr(out, "hull_blended", None) is not None and bool(out.hull_blended[0]):
         # the output is (1 − w)·output + w·(the visual hull carved at hull_blend_level of a voxel's footprint)
         info["hull_blend"] = {"weight": net.config.hull_blend_weight(int(images.shape[0])), "level": net.config.hull_blend_level}
+    if getattr(out, "hull_clip", 0.0) > 0:
+        # then multiplied by (1 − c) + c·(the touching visual hull): what no silhouette allows taken out
+        info["hull_clip"] = {"weight": out.hull_clip}
     return Reconstruction(prob, placement, "calibrated", info)
 
 

@@ -18,7 +18,10 @@ The same records choose the two averages of ``LSMConfig``: with the prior (``pri
 from a containment ``prior_blend_containment``) and, for the outputs not averaged with the
 prior (objects unlike the categories), with the visual hull carved at a quarter of a voxel's
 footprint (``hull_blend``); per view count, the weights with the highest mean IoU on the
-``--select`` set, in that order.
+``--select`` set, in that order. Last, the factor with the touching hull (``hull_clip``): the
+model with those choices reconstructs the ``--select`` set again and, per view count, the
+weight ``c`` of ``output·(1 − c + c·hull)`` with the highest mean IoU is chosen; every other set
+is reconstructed with the choices once more and reports the result with and without it.
 
     python scripts/bench_prior_gate.py --checkpoint p2v/weights/lsm-ctx-fusion-32 \\
         --select data/train:val --sets cats=data/eval_cats heldout=data/eval_heldout ood=data/eval_ood \\
@@ -48,8 +51,13 @@ def _parse_root(spec: str, default_split: str) -> tuple[str, str]:
     return root, split
 
 
-def measure(model, prior, root: str, split: str, views: list[int], max_per_category: int | None, progress: bool = True) -> list[dict[str, Any]]:
-    """Per object: taxonomy, id, and per view count containment, IoU@0.3 with and without the prior."""
+def measure(
+    model, prior, root: str, split: str, views: list[int], max_per_category: int | None, progress: bool = True, final: Any = None, only_final: bool = False
+) -> list[dict[str, Any]]:
+    """Per object: taxonomy, id, and per view count containment, IoU@0.3 with and without the prior
+    (the candidates :func:`choose` picks from); with ``final`` (an :class:`LSMConfig` of ``model``
+    with the gate and both averages chosen), also ``"clip"``: the IoU of that model's output times
+    ``1 − c + c·hull`` for each ``c`` of :data:`CLIP_GRID` (``only_final``: only that)."""
     import torch
     from torch.utils.data import DataLoader
     from tqdm import tqdm
@@ -73,6 +81,13 @@ def measure(model, prior, root: str, split: str, views: list[int], max_per_categ
             masks = batch["masks"][:, :v]
             with torch.inference_mode():
                 p = prior(batch["images"][:, :v], model.config.prior_views)
+                if final is not None:
+                    chosen = _with_config(model, final, *args, masks=masks, prior=p).volume.float()
+                    touching = carve(masks.float(), *[batch[k][:, :v].float() for k in ("K", "R", "t", "image_size")], grid_centers(batch["grid_translate"].float(), batch["grid_scale"].float(), res), footprint=model.config.hull_footprint).hull
+                    clip = [float(iou(chosen * (1 - c + c * touching), gt, thresholds=(0.3,))[0, 0]) for c in CLIP_GRID]
+                    if only_final:
+                        rec["views"][v] = {"clip": clip}
+                        continue
                 with_p = model(*args, masks=masks, prior=p)
                 without = model(*args, masks=masks, prior=None)
                 # the visual hull carved at HULL_BLEND_LEVEL of a voxel's footprint (LSMConfig.hull_blend_level)
@@ -88,6 +103,8 @@ def measure(model, prior, root: str, split: str, views: list[int], max_per_categ
                 # the output (with / without the prior) averaged with that hull, weight w on the hull
                 **{f"hull_{k}": [float(iou(((1 - w) * out.volume.float() + w * hull), gt, thresholds=(0.3,))[0, 0]) for w in HULL_BLEND_GRID] for k, out in (("with", with_p), ("without", without))},
             }
+            if final is not None:
+                rec["views"][v]["clip"] = clip
         records.append(rec)
     return records
 
@@ -99,6 +116,45 @@ BLEND_CONTAINMENT_GRID = tuple(round(0.6 + 0.05 * k, 2) for k in range(8))
 HULL_BLEND_GRID = tuple(round(0.1 * k, 1) for k in range(9))
 HULL_BLEND_LEVEL = 0.25  # LSMConfig.hull_blend_level's default
 GATE_GRID = np.round(np.arange(0.50, 1.0001, 0.01), 2)
+CLIP_GRID = tuple(round(0.1 * k, 1) for k in range(11))
+
+
+def _with_config(model, cfg, *args, **kwargs):
+    """``model(*args, **kwargs)`` under config ``cfg`` (the inference choices), ``model.config`` restored."""
+    old = model.config
+    model.config = cfg
+    try:
+        return model(*args, **kwargs)
+    finally:
+        model.config = old
+
+
+def per_view(weights: dict[int, float]) -> tuple[float, ...]:
+    """Weights chosen at some view counts as an ``LSMConfig`` tuple for 1 … max: a count between two
+    measured ones takes the lower one's weight."""
+    if not weights:
+        return ()
+    out, last = [], weights[min(weights)]
+    for v in range(1, max(weights) + 1):
+        last = weights.get(v, last)
+        out.append(float(last))
+    return tuple(out)
+
+
+def chosen_config(cfg, results: dict[str, Any]):
+    """``cfg`` with the gate and both averages of ``results`` (no ``hull_clip``)."""
+    import dataclasses
+
+    tau, blend, blend_from, hull = _summary_args(results)
+    return dataclasses.replace(cfg, prior_gate=tau, prior_blend=per_view(blend), prior_blend_containment=blend_from, hull_blend=per_view(hull), hull_clip=())
+
+
+def choose_clip(records: list[dict[str, Any]], views: list[int]) -> dict[int, float]:
+    """Per view count, the weight of ``hull_clip`` with the highest mean IoU on the records' ``"clip"``
+    (ties: the lowest); 0 where the records have none."""
+    if not records or "clip" not in records[0]["views"][views[0]]:
+        return {v: 0.0 for v in views}
+    return {v: float(CLIP_GRID[int(np.argmax(np.mean([r["views"][v]["clip"] for r in records], axis=0)))]) for v in views}
 
 
 def gated(records: list[dict[str, Any]], v: int, tau: float, blend: float = 0.0, blend_from: float = 0.0, hull: float = 0.0) -> float:
@@ -172,7 +228,13 @@ def _summary_args(results: dict[str, Any]) -> tuple[float, dict[int, float], flo
 
 
 def summarise(
-    records: list[dict[str, Any]], views: list[int], tau: float, blend: dict[int, float] | None = None, blend_from: float = 0.0, hull: dict[int, float] | None = None
+    records: list[dict[str, Any]],
+    views: list[int],
+    tau: float,
+    blend: dict[int, float] | None = None,
+    blend_from: float = 0.0,
+    hull: dict[int, float] | None = None,
+    clip: dict[int, float] | None = None,
 ) -> dict[str, Any]:
     out = {}
     for v in views:
@@ -191,6 +253,9 @@ def summarise(
             "share_gated_out": float(np.mean([r["containment"] < tau for r in rows])),
             "containment_median": float(np.median([r["containment"] for r in rows])),
         }
+        if clip is not None and rows and "clip" in rows[0]:
+            k = CLIP_GRID.index(round(clip.get(v, 0.0), 1))
+            out[v] |= {"final_no_clip": float(np.mean([r["clip"][0] for r in rows])), "final": float(np.mean([r["clip"][k] for r in rows]))}
     return out
 
 
@@ -233,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--select-max-objects-per-category", type=int, default=6)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", required=True, help="output stem (OUT.json, OUT.png)")
+    ap.add_argument("--prior-views", type=int, default=None, help="LSMConfig.prior_views to measure with (default: the checkpoint's)")
     ap.add_argument("--from-records", default=None, metavar="JSON", help="choose and report from the per-object records of an earlier run's OUT.json (no reconstruction)")
     args = ap.parse_args(argv)
 
@@ -253,15 +319,29 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{args.checkpoint}: needs a calibrated model with prior_input and hull_input")
     if cfg.prior_gate or cfg.prior_blend or cfg.hull_blend:
         raise SystemExit(f"{args.checkpoint} already gates or averages its output (prior_gate / prior_blend / hull_blend); measure the model without them")
+    if cfg.hull_clip:
+        raise SystemExit(f"{args.checkpoint} already multiplies its output with the hull (hull_clip); measure the model without it")
+    if args.prior_views is not None:
+        import dataclasses
+
+        net.config = dataclasses.replace(cfg, prior_views=args.prior_views)
     model = inference_model(net, "cpu", bf16=False)
     prior = UncalibratedPrior(None, "cpu")
     t0 = time.perf_counter()
     sel_root, sel_split = _parse_root(args.select, "val")
     sel = measure(model, prior, sel_root, sel_split, args.views, args.select_max_objects_per_category)
-    results: dict[str, Any] = {"checkpoint": args.checkpoint or "bundled", "machine": describe(), "views": args.views, **choose(sel, args.views)}
+    results: dict[str, Any] = {"checkpoint": args.checkpoint or "bundled", "machine": describe(), "views": args.views, "prior_views": model.config.prior_views, **choose(sel, args.views)}
+    # Last, the factor with the hull, on the outputs of the model with those choices.
+    final = chosen_config(model.config, results)
+    again = measure(model, prior, sel_root, sel_split, args.views, args.select_max_objects_per_category, final=final, only_final=True)
+    for r, f in zip(sel, again):
+        for v in args.views:
+            r["views"][v]["clip"] = f["views"][v]["clip"]
+    clip = choose_clip(sel, args.views)
+    results["hull_clip"] = {"weights": {str(v): w for v, w in clip.items()}, "grid": list(CLIP_GRID)}
     tau, blend, blend_from, hull = _summary_args(results)
     results |= {
-        "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau, blend, blend_from, hull), "records": sel},
+        "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau, blend, blend_from, hull, clip), "records": sel},
         "sets": {},
         "note": "IoU@0.3, data set's cameras; containment = prior mass inside the visual hull of the silhouettes (inputs only)",
     }
@@ -270,8 +350,8 @@ def main(argv: list[str] | None = None) -> int:
     for item in args.sets:
         name, _, spec = item.partition("=")
         root, split = _parse_root(spec, "test")
-        recs = measure(model, prior, root, split, args.views, args.max_objects_per_category)
-        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau, blend, blend_from, hull), "records": recs}
+        recs = measure(model, prior, root, split, args.views, args.max_objects_per_category, final=final)
+        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau, blend, blend_from, hull, clip), "records": recs}
         results["seconds"] = time.perf_counter() - t0
         write_json(out.with_suffix(".json"), results)
     results["seconds"] = time.perf_counter() - t0
@@ -288,16 +368,28 @@ def report_from_records(args) -> int:
     old = json.loads(Path(args.from_records).read_text())
     sel = _int_views(old["select"]["records"])
     views = [int(v) for v in old["views"]]
-    results = {**{k: old[k] for k in ("checkpoint", "machine", "note") if k in old}, "views": views, **choose(sel, views)}
+    results = {**{k: old[k] for k in ("checkpoint", "machine", "note", "prior_views") if k in old}, "views": views, **choose(sel, views)}
+    # The records' "clip" values are of the model with the old run's choices: valid only if these are the same.
+    same = all(results.get(k) == old.get(k) for k in ("threshold", "blend", "hull_blend"))
+    clip = choose_clip(sel, views) if same else {v: 0.0 for v in views}
+    if not same:
+        for r in sel:
+            for x in r["views"].values():
+                x.pop("clip", None)
+    results["hull_clip"] = {"weights": {str(v): w for v, w in clip.items()}, "grid": list(CLIP_GRID)}
     tau, blend, blend_from, hull = _summary_args(results)
     results |= {
-        "select": {"name": old["select"]["name"], "summary": summarise(sel, views, tau, blend, blend_from, hull), "records": sel},
+        "select": {"name": old["select"]["name"], "summary": summarise(sel, views, tau, blend, blend_from, hull, clip), "records": sel},
         "sets": {},
         "from_records": Path(args.from_records).name,
     }
     for name, entry in old["sets"].items():
         recs = _int_views(entry["records"])
-        results["sets"][name] = {**{k: entry[k] for k in ("root", "split") if k in entry}, "summary": summarise(recs, views, tau, blend, blend_from, hull), "records": recs}
+        if not same:
+            for r in recs:
+                for x in r["views"].values():
+                    x.pop("clip", None)
+        results["sets"][name] = {**{k: entry[k] for k in ("root", "split") if k in entry}, "summary": summarise(recs, views, tau, blend, blend_from, hull, clip), "records": recs}
     finish(results, views, Path(args.out))
     return 0
 
@@ -314,11 +406,13 @@ def finish(results: dict[str, Any], views: list[int], out: Path) -> None:
     plot(results_plot, views, out.with_suffix(".png"))
     print(
         f"threshold {tau:.2f}, averaged with the prior from containment {blend_from:.2f} at weights " + " ".join(f"{v}v {w:.1f}" for v, w in blend.items())
-        + ", with the hull elsewhere at " + " ".join(f"{v}v {w:.1f}" for v, w in hull.items()) + f" (chosen on {results['select']['name']})"
+        + ", with the hull elsewhere at " + " ".join(f"{v}v {w:.1f}" for v, w in hull.items())
+        + ", times the hull at " + " ".join(f"{v}v {w:.1f}" for v, w in results.get("hull_clip", {}).get("weights", {}).items())
+        + f" (chosen on {results['select']['name']})"
     )
     for name, entry in [(results["select"]["name"], results["select"])] + list(results["sets"].items()):
         s = entry["summary"]
-        print(f"{name}: " + "  ".join(f"{v}v with {s[v]['with_prior']:.3f} without {s[v]['without_prior']:.3f} gated {s[v]['gated']:.3f} (out {s[v]['share_gated_out']:.0%}) +average {s[v]['gated_blend']:.3f} ({s[v]['share_blended']:.0%}) +hull {s[v]['gated_blend_hull']:.3f} ({s[v]['share_hull_blended']:.0%}) prior {s[v]['prior_alone']:.3f}" for v in views))
+        print(f"{name}: " + "  ".join(f"{v}v with {s[v]['with_prior']:.3f} without {s[v]['without_prior']:.3f} gated {s[v]['gated']:.3f} (out {s[v]['share_gated_out']:.0%}) +average {s[v]['gated_blend']:.3f} ({s[v]['share_blended']:.0%}) +hull {s[v]['gated_blend_hull']:.3f} ({s[v]['share_hull_blended']:.0%}) final {s[v].get('final', float('nan')):.3f} prior {s[v]['prior_alone']:.3f}" for v in views))
 
 
 if __name__ == "__main__":

@@ -477,3 +477,45 @@ def test_bench_prior_gate_chooses_the_hull_weight_where_the_prior_is_not_average
     assert s["gated_blend_hull"] > s["gated_blend"] and s["share_hull_blended"] == 0.5
     old = [{"views": {8: {k: v for k, v in r["views"][8].items() if not k.startswith("hull_")}}} for r in records]
     assert bpg.choose(old, [8])["hull_blend"]["weights"]["8"] == 0.0  # records of older runs: no hull average
+
+
+def test_hull_clip_multiplies_the_output_with_the_touching_hull_last():
+    """``hull_clip``: per view count, ``output·(1 − c + c·hull)`` after both averages, for every sample;
+    a factor, so it commutes with them; the logits follow the volume."""
+    from calib.hull import carve
+
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="hull_clip needs"):
+        LSMConfig(**SMALL, hull_clip=(0.5,))
+    cfg = LSMConfig(**SMALL, hull_input=True, prior_input=True, prior_blend=(0.5,))
+    clipped = LSMConfig(**{**cfg.to_dict(), "hull_clip": [0.0, 0.6]})
+    assert LSMConfig.from_dict(clipped.to_dict()) == clipped and [clipped.hull_clip_weight(v) for v in (1, 2, 3)] == [0.0, 0.6, 0.6]
+    model, other = LSMFusionNet(cfg).eval(), LSMFusionNet(clipped).eval()
+    other.load_state_dict(model.state_dict())
+    b = _batch(b=2, v=2)
+    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    prior = torch.rand(2, 32, 32, 32)
+    with torch.no_grad():
+        plain, out = model(*args, masks=b["masks"], prior=prior), other(*args, masks=b["masks"], prior=prior)
+        one = other(*[a[:, :1] if a.ndim > 2 and a.shape[1] == 2 else a for a in args], masks=b["masks"][:, :1], prior=prior)
+    centers = grid_centers(b["grid_translate"], b["grid_scale"], 32)
+    hull = carve(b["masks"], *[b[k] for k in ("K", "R", "t", "image_size")], centers).hull
+    assert 0 < float(hull.mean()) < 1 and out.hull_clip == 0.6 and plain.hull_clip == 0.0 and one.hull_clip == 0.0
+    torch.testing.assert_close(out.volume, plain.volume * (0.4 + 0.6 * hull), atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(torch.sigmoid(out.logits), out.volume, atol=1e-4, rtol=1e-3)
+
+
+def test_bench_prior_gate_chooses_the_hull_clip_last_and_spreads_weights_over_view_counts():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("bench_prior_gate", Path(__file__).resolve().parents[1] / "scripts" / "bench_prior_gate.py")
+    bpg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bpg)
+    grid = np.array(bpg.CLIP_GRID)
+    records = [{"views": {1: {"clip": list(0.5 + 0.1 * grid)}, 8: {"clip": list(0.8 - 0.2 * (grid - 0.3) ** 2)}}} for _ in range(3)]
+    assert bpg.choose_clip(records, [1, 8]) == {1: 1.0, 8: 0.3}
+    assert bpg.choose_clip([{"views": {1: {"with": 0.5}}}], [1]) == {1: 0.0}  # older records: none
+    assert bpg.per_view({1: 0.7, 2: 0.5, 4: 0.2, 8: 0.1}) == (0.7, 0.5, 0.5, 0.2, 0.2, 0.2, 0.2, 0.1) and bpg.per_view({}) == ()
+    cfg = bpg.chosen_config(LSMConfig(**SMALL, hull_input=True, prior_input=True), {"threshold": 0.6, "blend": {"containment": 0.7, "weights": {"1": 0.7, "2": 0.5}}, "hull_blend": {"weights": {"1": 0.0, "2": 0.2}}})
+    assert (cfg.prior_gate, cfg.prior_blend, cfg.prior_blend_containment, cfg.hull_blend, cfg.hull_clip) == (0.6, (0.7, 0.5), 0.7, (0.0, 0.2), ())
