@@ -12,7 +12,6 @@ and the uncalibrated reconstruction (the bundled Pix2Vox++/F) when it takes the 
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import time
 from pathlib import Path
@@ -44,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
 
     from p2v.checkpoint import load_checkpoint, resolve_model
+    from p2v.cpu import describe
     from p2v.io import write_json
     from p2v.models.inference import inference_autocast, inference_model
     from p2v.routes import UncalibratedPrior
@@ -84,8 +84,8 @@ def main(argv: list[str] | None = None) -> int:
                 prior(_inputs(v)[0])
             prior_times[v].append(time.perf_counter() - t0)
     result = {
-        "machine": {"cpu": platform.processor() or platform.machine(), "isa": torch.backends.cpu.get_cpu_capability(), "threads": args.threads},
-        "note": "median seconds per object over repeats, checkpoints interleaved; includes the hull and the Pix2Vox++ prior where the checkpoint takes them",
+        "machine": describe(),
+        "note": "median seconds per object over repeats, checkpoints interleaved; includes the hull and the Pix2Vox++ prior (from LSMConfig.prior_views of the views) where the checkpoint takes them; prior_ms_per_object: Pix2Vox++ on all views",
         "models": {
             label: {
                 "checkpoint": spec.partition("=")[2],

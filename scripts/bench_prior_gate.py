@@ -131,14 +131,12 @@ def _with_config(model, cfg, *args, **kwargs):
 
 def per_view(weights: dict[int, float]) -> tuple[float, ...]:
     """Weights chosen at some view counts as an ``LSMConfig`` tuple for 1 … max: a count between two
-    measured ones takes the lower one's weight."""
+    measured ones takes the linear interpolation of theirs (rounded to 0.001), one below the first
+    measured count the first's."""
     if not weights:
         return ()
-    out, last = [], weights[min(weights)]
-    for v in range(1, max(weights) + 1):
-        last = weights.get(v, last)
-        out.append(float(last))
-    return tuple(out)
+    known = sorted(weights)
+    return tuple(float(np.round(np.interp(v, known, [weights[k] for k in known]), 3)) for v in range(1, known[-1] + 1))
 
 
 def chosen_config(cfg, results: dict[str, Any]):

@@ -516,6 +516,6 @@ def test_bench_prior_gate_chooses_the_hull_clip_last_and_spreads_weights_over_vi
     records = [{"views": {1: {"clip": list(0.5 + 0.1 * grid)}, 8: {"clip": list(0.8 - 0.2 * (grid - 0.3) ** 2)}}} for _ in range(3)]
     assert bpg.choose_clip(records, [1, 8]) == {1: 1.0, 8: 0.3}
     assert bpg.choose_clip([{"views": {1: {"with": 0.5}}}], [1]) == {1: 0.0}  # older records: none
-    assert bpg.per_view({1: 0.7, 2: 0.5, 4: 0.2, 8: 0.1}) == (0.7, 0.5, 0.5, 0.2, 0.2, 0.2, 0.2, 0.1) and bpg.per_view({}) == ()
+    assert bpg.per_view({1: 0.7, 2: 0.5, 4: 0.2, 8: 0.1}) == (0.7, 0.5, 0.35, 0.2, 0.175, 0.15, 0.125, 0.1) and bpg.per_view({}) == ()
     cfg = bpg.chosen_config(LSMConfig(**SMALL, hull_input=True, prior_input=True), {"threshold": 0.6, "blend": {"containment": 0.7, "weights": {"1": 0.7, "2": 0.5}}, "hull_blend": {"weights": {"1": 0.0, "2": 0.2}}})
     assert (cfg.prior_gate, cfg.prior_blend, cfg.prior_blend_containment, cfg.hull_blend, cfg.hull_clip) == (0.6, (0.7, 0.5), 0.7, (0.0, 0.2), ())
