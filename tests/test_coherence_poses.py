@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import cv2
@@ -261,3 +262,23 @@ def _with_azimuths(params: torch.Tensor, azimuths: torch.Tensor) -> torch.Tensor
     p = params.clone()
     p[:, 0] = azimuths
     return p
+
+
+def test_the_frame_is_turned_to_the_hulls_box_and_look_at_follows():
+    """``align_yaw``: the L-shaped object (boxes on the data set's axes) seen from azimuths 35°, 80°, …
+    lands in a frame whose x and z axes are its box's (the turn between the estimate's frame and the
+    data set's is a multiple of 90° about +Y); without it the frame keeps view 0's azimuth (35° off).
+    ``look_at`` is where the cameras look in either."""
+    from calib.align import first_view_gauge, optical_axes_center
+
+    cams = cameras([35.0, 80.0, 155.0, 215.0, 275.0, 345.0])
+    masks = box_masks(L_SHAPE, cams, 137)
+    for align, aligned in ((True, True), (False, False)):
+        res = estimate_coherence_poses(masks, cams.K, r2n2_coherence_options(align_yaw=align))
+        _, M, _ = first_view_gauge(res.cameras, cams, res.look_at)
+        turn = math.degrees(math.atan2(M[0, 2], M[0, 0]))  # M: a turn about +Y (roll-free, Y up)
+        off = abs((turn + 45.0) % 90.0 - 45.0)
+        assert (off < 6.0) == aligned, (align, turn)
+        assert abs(M[1, 1]) > 0.99
+        np.testing.assert_allclose(optical_axes_center(res.cameras), res.look_at.numpy(), atol=0.05)
+        assert ("yaw_deg" in res.report["frame"]) and (align or res.report["frame"]["yaw_deg"] == 0.0)
