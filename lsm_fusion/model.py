@@ -98,6 +98,13 @@ class LSMConfig:
             network's output as it is. An inference choice, as the gate (chosen on validation
             data by ``scripts/bench_prior_gate.py``): where the silhouettes say little (one or two
             views) the two reconstructions' errors differ, and their average beats either.
+        prior_blend_logit: with ``prior_input``: per view count, the prior's weight ``w`` in an
+            average of *logits* instead, ``σ((1 − w)·logit(σ(logits)) + w·logit(prior))`` (a weighted
+            geometric mean of the odds: where both are confident it stays confident, where they
+            disagree it follows the surer one), on the same samples as ``prior_blend``; at each view
+            count at most one of the two is non-zero. ``()`` (the default): none. Chosen with
+            ``prior_blend`` by ``scripts/bench_prior_gate.py``. Probabilities are clamped to
+            ``[1e-4, 1 − 1e-4]`` first.
         hull_blend: with masks: per view count, the weight ``w`` of the visual hull carved at
             ``hull_blend_level`` in an average with the output, ``(1 − w)·output + w·hull``, for
             the samples whose output was not averaged with the prior (no prior, prior gated out or
@@ -148,6 +155,7 @@ class LSMConfig:
     prior_blend: tuple[float, ...] = ()
     prior_blend_containment: float = 0.0
     hull_blend: tuple[float, ...] = ()
+    prior_blend_logit: tuple[float, ...] = ()
     hull_blend_level: float = 0.25
     prior_views: int = 0
     hull_clip: tuple[float, ...] = ()
@@ -169,6 +177,10 @@ class LSMConfig:
             object.__setattr__(self, "unet3d_channels", tuple(int(c) for c in self.unet3d_channels))
         self._fractions("hull_levels", "hull_levels", self.needs_masks, "silhouette_input or hull_input")
         self._fractions("prior_blend", "prior_blend weights", self.prior_input, "prior_input")
+        self._fractions("prior_blend_logit", "prior_blend_logit weights", self.prior_input, "prior_input")
+        for v in range(1, max(len(self.prior_blend), len(self.prior_blend_logit)) + 1):
+            if self.blend_weight(v) > 0 and self.blend_logit_weight(v) > 0:
+                raise ValueError(f"prior_blend and prior_blend_logit are both non-zero at {v} views: one average per view count")
         if not 0.0 <= self.prior_blend_containment <= 1.0:
             raise ValueError(f"prior_blend_containment must be in [0, 1], got {self.prior_blend_containment}")
         if self.prior_blend_containment > 0 and not self.hull_input:
@@ -198,6 +210,10 @@ class LSMConfig:
     def blend_weight(self, views: int) -> float:
         """The prior's weight in the output at ``views`` views (``prior_blend``; 0 without)."""
         return self._at_views(self.prior_blend, views)
+
+    def blend_logit_weight(self, views: int) -> float:
+        """The prior's weight in the average of logits at ``views`` views (``prior_blend_logit``; 0 without)."""
+        return self._at_views(self.prior_blend_logit, views)
 
     def hull_clip_weight(self, views: int) -> float:
         """``c`` of ``hull_clip`` for ``views`` views (0 without one)."""
@@ -245,6 +261,9 @@ class LSMConfig:
         if unknown:
             raise ValueError(f"unknown LSMConfig keys: {', '.join(unknown)}")
         return LSMConfig(**d)
+
+
+_LOGIT_EPS = 1e-4  # probabilities clamped to [eps, 1 - eps] before an average of logits (prior_blend_logit)
 
 
 def prior_containment(prior: Tensor, hull: Tensor) -> Tensor:
@@ -384,12 +403,17 @@ class LSMFusionNet(nn.Module):
         else:
             logits = self.unet3d(fused)
         volume = torch.sigmoid(logits)
-        w = cfg.blend_weight(images.shape[1])
+        w, wl = cfg.blend_weight(images.shape[1]), cfg.blend_logit_weight(images.shape[1])
         blended = None
-        if w > 0 and prior is not None:
+        if (w > 0 or wl > 0) and prior is not None:
             blended = used if (containment is None or cfg.prior_blend_containment <= 0) else used & (containment >= cfg.prior_blend_containment)
             if bool(blended.any()):
-                mixed = (1.0 - w) * volume + w * prior.to(volume.dtype).clamp(0, 1)
+                p = prior.to(volume.dtype).clamp(0, 1)
+                if wl > 0:
+                    odds = lambda x: torch.logit(x.float().clamp(_LOGIT_EPS, 1.0 - _LOGIT_EPS))  # noqa: E731
+                    mixed = torch.sigmoid((1.0 - wl) * odds(volume) + wl * odds(p)).to(volume.dtype)
+                else:
+                    mixed = (1.0 - w) * volume + w * p
                 volume = torch.where(blended.view(-1, 1, 1, 1), mixed, volume)
         wh = cfg.hull_blend_weight(images.shape[1])
         hull_blended = None

@@ -215,7 +215,11 @@ def reconstruct_calibrated(
     if getattr(net.config, "prior_input", False):
         info["prior"] = prior_note(out, getattr(net.config, "prior_gate", 0.0), given=prior is not None, gated=gate_prior)
         if getattr(out, "prior_blended", None) is not None and bool(out.prior_blended[0]):
-            info["prior"]["blend"] = net.config.blend_weight(int(images.shape[0]))  # the output is (1 − w)·network + w·prior
+            v = int(images.shape[0])
+            if net.config.blend_logit_weight(v) > 0:  # σ((1 − w)·logit(network) + w·logit(prior))
+                info["prior"].update(blend=net.config.blend_logit_weight(v), blend_space="logit")
+            else:  # the output is (1 − w)·network + w·prior
+                info["prior"].update(blend=net.config.blend_weight(v), blend_space="probability")
     if getattr(out, "hull_blended", None) is not None and bool(out.hull_blended[0]):
         # the output is (1 − w)·output + w·(the visual hull carved at hull_blend_level of a voxel's footprint)
         info["hull_blend"] = {"weight": net.config.hull_blend_weight(int(images.shape[0])), "level": net.config.hull_blend_level}

@@ -100,6 +100,8 @@ def measure(
                 "without": float(iou(without.volume.float(), gt, thresholds=(0.3,))[0, 0]),
                 # the output averaged with the prior, weight w on the prior (w = 1: Pix2Vox++ alone)
                 "blend": [float(iou(((1 - w) * with_p.volume.float() + w * p.float()), gt, thresholds=(0.3,))[0, 0]) for w in BLEND_GRID],
+                # the same as an average of logits (LSMConfig.prior_blend_logit)
+                "blend_logit": [float(iou(_logit_average(with_p.volume, p, w), gt, thresholds=(0.3,))[0, 0]) for w in BLEND_GRID],
                 # the output (with / without the prior) averaged with that hull, weight w on the hull
                 **{f"hull_{k}": [float(iou(((1 - w) * out.volume.float() + w * hull), gt, thresholds=(0.3,))[0, 0]) for w in HULL_BLEND_GRID] for k, out in (("with", with_p), ("without", without))},
             }
@@ -117,6 +119,19 @@ HULL_BLEND_GRID = tuple(round(0.1 * k, 1) for k in range(9))
 HULL_BLEND_LEVEL = 0.25  # LSMConfig.hull_blend_level's default
 GATE_GRID = np.round(np.arange(0.50, 1.0001, 0.01), 2)
 CLIP_GRID = tuple(round(0.1 * k, 1) for k in range(11))
+
+
+def _logit_average(a, b, w: float):
+    """``σ((1 − w)·logit(a) + w·logit(b))`` of probabilities clamped as ``LSMFusionNet.forward`` does."""
+    import torch
+
+    from lsm_fusion.model import _LOGIT_EPS
+
+    odds = lambda x: torch.logit(x.float().clamp(_LOGIT_EPS, 1.0 - _LOGIT_EPS))  # noqa: E731
+    return torch.sigmoid((1 - w) * odds(a) + w * odds(b))
+
+
+SPACES = ("probability", "logit")
 
 
 def _with_config(model, cfg, *args, **kwargs):
@@ -139,12 +154,33 @@ def per_view(weights: dict[int, float]) -> tuple[float, ...]:
     return tuple(float(np.round(np.interp(v, known, [weights[k] for k in known]), 3)) for v in range(1, known[-1] + 1))
 
 
+def per_view_blend(weights: dict[int, float], spaces: dict[int, str]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``(prior_blend, prior_blend_logit)`` tuples for 1 … max from weights and spaces chosen at some
+    view counts: interpolated as :func:`per_view` between two measured counts of the same space,
+    else the lower one's (one average per view count)."""
+    if not weights:
+        return (), ()
+    known = sorted(weights)
+    prob, logit = [], []
+    for v in range(1, known[-1] + 1):
+        lo = max([k for k in known if k <= v], default=known[0])
+        hi = min([k for k in known if k >= v], default=known[-1])
+        sp = spaces.get(lo, "probability")
+        w = weights[lo] if (lo == hi or spaces.get(hi, "probability") != sp) else float(np.round(np.interp(v, [lo, hi], [weights[lo], weights[hi]]), 3))
+        prob.append(float(w) if sp == "probability" else 0.0)
+        logit.append(float(w) if sp == "logit" else 0.0)
+    return tuple(prob), (tuple(logit) if any(logit) else ())
+
+
 def chosen_config(cfg, results: dict[str, Any]):
     """``cfg`` with the gate and both averages of ``results`` (no ``hull_clip``)."""
     import dataclasses
 
     tau, blend, blend_from, hull = _summary_args(results)
-    return dataclasses.replace(cfg, prior_gate=tau, prior_blend=per_view(blend), prior_blend_containment=blend_from, hull_blend=per_view(hull), hull_clip=())
+    prob, logit = per_view_blend(blend, _spaces(results))
+    return dataclasses.replace(
+        cfg, prior_gate=tau, prior_blend=prob, prior_blend_logit=logit, prior_blend_containment=blend_from, hull_blend=per_view(hull), hull_clip=()
+    )
 
 
 def choose_clip(records: list[dict[str, Any]], views: list[int]) -> dict[int, float]:
@@ -155,18 +191,21 @@ def choose_clip(records: list[dict[str, Any]], views: list[int]) -> dict[int, fl
     return {v: float(CLIP_GRID[int(np.argmax(np.mean([r["views"][v]["clip"] for r in records], axis=0)))]) for v in views}
 
 
-def gated(records: list[dict[str, Any]], v: int, tau: float, blend: float = 0.0, blend_from: float = 0.0, hull: float = 0.0) -> float:
+def gated(
+    records: list[dict[str, Any]], v: int, tau: float, blend: float = 0.0, blend_from: float = 0.0, hull: float = 0.0, space: str = "probability"
+) -> float:
     """Mean IoU with the prior used where containment reaches ``tau`` (and, where it reaches
-    ``blend_from`` too, the output averaged with it at weight ``blend``), the model without it
-    elsewhere; the outputs not averaged with the prior averaged with the visual hull at weight
-    ``hull`` (``LSMFusionNet.forward``'s order)."""
+    ``blend_from`` too, the output averaged with it at weight ``blend``, of probabilities or of
+    logits: ``space``), the model without it elsewhere; the outputs not averaged with the prior
+    averaged with the visual hull at weight ``hull`` (``LSMFusionNet.forward``'s order)."""
     k = BLEND_GRID.index(round(blend, 1))
     kh = HULL_BLEND_GRID.index(round(hull, 1))
+    key = "blend_logit" if space == "logit" else "blend"
 
     def one(x: dict[str, Any]) -> float:
         used = x["containment"] >= tau
         if used and blend > 0 and x["containment"] >= blend_from:
-            return x["blend"][k]
+            return x[key][k]
         src = "with" if used else "without"
         return x[f"hull_{src}"][kh] if hull > 0 else x[src]
 
@@ -174,19 +213,26 @@ def gated(records: list[dict[str, Any]], v: int, tau: float, blend: float = 0.0,
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def choose_blend(records: list[dict[str, Any]], views: list[int], tau: float) -> tuple[float, dict[int, float]]:
-    """``(blend_from, weights)``: the containment from which the output is averaged with the
-    prior and, per view count, the prior's weight, with the highest mean IoU over ``views``
-    (ties: the higher containment, the lower weight: the model's own output kept most)."""
+def choose_blend(records: list[dict[str, Any]], views: list[int], tau: float) -> tuple[float, dict[int, float], dict[int, str]]:
+    """``(blend_from, weights, spaces)``: the containment from which the output is averaged with the
+    prior and, per view count, the prior's weight and whether probabilities or logits are averaged
+    (logits only where the records have them), with the highest mean IoU over ``views`` (ties: the
+    higher containment, probabilities, the lower weight: the model's own output kept most)."""
+    spaces = [sp for sp in SPACES if sp == "probability" or (records and "blend_logit" in records[0]["views"][views[0]])]
     best = None
     for c in BLEND_CONTAINMENT_GRID:
         if c < tau:
             continue
-        weights = {v: float(BLEND_GRID[int(np.argmax([gated(records, v, tau, w, c) for w in BLEND_GRID]))]) for v in views}
-        score = float(np.mean([gated(records, v, tau, weights[v], c) for v in views]))
+        weights, chosen = {}, {}
+        for v in views:
+            cands = [(gated(records, v, tau, w, c, space=sp), -i, -j, sp, w) for i, sp in enumerate(spaces) for j, w in enumerate(BLEND_GRID)]
+            _, _, _, chosen[v], weights[v] = max(cands)
+            if weights[v] == 0:
+                chosen[v] = "probability"
+        score = float(np.mean([gated(records, v, tau, weights[v], c, space=chosen[v]) for v in views]))
         if best is None or score > best[0] + 1e-9:
-            best = (score, c, weights)
-    return (best[1], best[2]) if best else (tau, {v: 0.0 for v in views})
+            best = (score, c, {v: float(w) for v, w in weights.items()}, chosen)
+    return (best[1], best[2], best[3]) if best else (tau, {v: 0.0 for v in views}, {v: "probability" for v in views})
 
 
 def choose_threshold(records: list[dict[str, Any]], views: list[int], grid: np.ndarray) -> float:
@@ -195,23 +241,25 @@ def choose_threshold(records: list[dict[str, Any]], views: list[int], grid: np.n
     return float(grid[int(np.argmax(scores))])
 
 
-def choose_hull_blend(records: list[dict[str, Any]], views: list[int], tau: float, blend: dict[int, float], blend_from: float) -> dict[int, float]:
+def choose_hull_blend(
+    records: list[dict[str, Any]], views: list[int], tau: float, blend: dict[int, float], blend_from: float, spaces: dict[int, str] | None = None
+) -> dict[int, float]:
     """Per view count, the hull's weight with the highest mean IoU given the gate and the average
     with the prior (ties: the lowest); 0 where the records have no hull averages (older runs)."""
     if not records or "hull_with" not in records[0]["views"][views[0]]:
         return {v: 0.0 for v in views}
-    return {v: float(HULL_BLEND_GRID[int(np.argmax([gated(records, v, tau, blend[v], blend_from, w) for w in HULL_BLEND_GRID]))]) for v in views}
+    return {v: float(HULL_BLEND_GRID[int(np.argmax([gated(records, v, tau, blend[v], blend_from, w, (spaces or {}).get(v, "probability")) for w in HULL_BLEND_GRID]))]) for v in views}
 
 
 def choose(records: list[dict[str, Any]], views: list[int]) -> dict[str, Any]:
     """The gate threshold, then the average with the prior, then the average with the hull, chosen on
     ``records``: the results' choice entries."""
     tau = choose_threshold(records, views, GATE_GRID)
-    blend_from, blend = choose_blend(records, views, tau)
-    hull = choose_hull_blend(records, views, tau, blend, blend_from)
+    blend_from, blend, spaces = choose_blend(records, views, tau)
+    hull = choose_hull_blend(records, views, tau, blend, blend_from, spaces)
     return {
         "threshold": tau,
-        "blend": {"containment": blend_from, "weights": {str(v): w for v, w in blend.items()}},
+        "blend": {"containment": blend_from, "weights": {str(v): w for v, w in blend.items()}, "space": {str(v): sp for v, sp in spaces.items()}},
         "blend_grid": list(BLEND_GRID),
         "hull_blend": {"level": HULL_BLEND_LEVEL, "weights": {str(v): w for v, w in hull.items()}},
         "hull_blend_grid": list(HULL_BLEND_GRID),
@@ -225,6 +273,11 @@ def _summary_args(results: dict[str, Any]) -> tuple[float, dict[int, float], flo
     return results["threshold"], {int(v): w for v, w in b["weights"].items()}, b["containment"], {int(v): w for v, w in h.items()}
 
 
+def _spaces(results: dict[str, Any]) -> dict[int, str]:
+    """Per view count, whether the chosen average is of probabilities or of logits (older results: probabilities)."""
+    return {int(v): sp for v, sp in results["blend"].get("space", {}).items()}
+
+
 def summarise(
     records: list[dict[str, Any]],
     views: list[int],
@@ -233,19 +286,22 @@ def summarise(
     blend_from: float = 0.0,
     hull: dict[int, float] | None = None,
     clip: dict[int, float] | None = None,
+    spaces: dict[int, str] | None = None,
 ) -> dict[str, Any]:
     out = {}
     for v in views:
         rows = [r["views"][v] for r in records]
         wb, wh = (blend or {}).get(v, 0.0), (hull or {}).get(v, 0.0)
+        sp = (spaces or {}).get(v, "probability")
         out[v] = {
             "with_prior": float(np.mean([r["with"] for r in rows])),
             "without_prior": float(np.mean([r["without"] for r in rows])),
             "prior_alone": float(np.mean([r["blend"][-1] for r in rows])),
             "gated": gated(records, v, tau),
-            "gated_blend": gated(records, v, tau, wb, blend_from),
+            "gated_blend": gated(records, v, tau, wb, blend_from, space=sp),
+            "blend_space": sp,
             "share_blended": float(np.mean([r["containment"] >= max(tau, blend_from) for r in rows])) if wb > 0 else 0.0,
-            "gated_blend_hull": gated(records, v, tau, wb, blend_from, wh),
+            "gated_blend_hull": gated(records, v, tau, wb, blend_from, wh, sp),
             "share_hull_blended": (1.0 - (float(np.mean([r["containment"] >= max(tau, blend_from) for r in rows])) if wb > 0 else 0.0)) if wh > 0 else 0.0,
             "oracle": float(np.mean([max(r["with"], r["without"]) for r in rows])),
             "share_gated_out": float(np.mean([r["containment"] < tau for r in rows])),
@@ -315,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = net.config
     if not (getattr(cfg, "prior_input", False) and getattr(cfg, "hull_input", False)):
         raise SystemExit(f"{args.checkpoint}: needs a calibrated model with prior_input and hull_input")
-    if cfg.prior_gate or cfg.prior_blend or cfg.hull_blend:
+    if cfg.prior_gate or cfg.prior_blend or cfg.prior_blend_logit or cfg.hull_blend:
         raise SystemExit(f"{args.checkpoint} already gates or averages its output (prior_gate / prior_blend / hull_blend); measure the model without them")
     if cfg.hull_clip:
         raise SystemExit(f"{args.checkpoint} already multiplies its output with the hull (hull_clip); measure the model without it")
@@ -339,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:
     results["hull_clip"] = {"weights": {str(v): w for v, w in clip.items()}, "grid": list(CLIP_GRID)}
     tau, blend, blend_from, hull = _summary_args(results)
     results |= {
-        "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau, blend, blend_from, hull, clip), "records": sel},
+        "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau, blend, blend_from, hull, clip, _spaces(results)), "records": sel},
         "sets": {},
         "note": "IoU@0.3, data set's cameras; containment = prior mass inside the visual hull of the silhouettes (inputs only)",
     }
@@ -349,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         name, _, spec = item.partition("=")
         root, split = _parse_root(spec, "test")
         recs = measure(model, prior, root, split, args.views, args.max_objects_per_category, final=final)
-        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau, blend, blend_from, hull, clip), "records": recs}
+        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau, blend, blend_from, hull, clip, _spaces(results)), "records": recs}
         results["seconds"] = time.perf_counter() - t0
         write_json(out.with_suffix(".json"), results)
     results["seconds"] = time.perf_counter() - t0
@@ -368,7 +424,7 @@ def report_from_records(args) -> int:
     views = [int(v) for v in old["views"]]
     results = {**{k: old[k] for k in ("checkpoint", "machine", "note", "prior_views") if k in old}, "views": views, **choose(sel, views)}
     # The records' "clip" values are of the model with the old run's choices: valid only if these are the same.
-    same = all(results.get(k) == old.get(k) for k in ("threshold", "blend", "hull_blend"))
+    same = all(results.get(k) == old.get(k) for k in ("threshold", "blend", "hull_blend"))  # (a "space" entry counts: older runs had none)
     clip = choose_clip(sel, views) if same else {v: 0.0 for v in views}
     if not same:
         for r in sel:
@@ -377,7 +433,7 @@ def report_from_records(args) -> int:
     results["hull_clip"] = {"weights": {str(v): w for v, w in clip.items()}, "grid": list(CLIP_GRID)}
     tau, blend, blend_from, hull = _summary_args(results)
     results |= {
-        "select": {"name": old["select"]["name"], "summary": summarise(sel, views, tau, blend, blend_from, hull, clip), "records": sel},
+        "select": {"name": old["select"]["name"], "summary": summarise(sel, views, tau, blend, blend_from, hull, clip, _spaces(results)), "records": sel},
         "sets": {},
         "from_records": Path(args.from_records).name,
     }
@@ -387,7 +443,7 @@ def report_from_records(args) -> int:
             for r in recs:
                 for x in r["views"].values():
                     x.pop("clip", None)
-        results["sets"][name] = {**{k: entry[k] for k in ("root", "split") if k in entry}, "summary": summarise(recs, views, tau, blend, blend_from, hull, clip), "records": recs}
+        results["sets"][name] = {**{k: entry[k] for k in ("root", "split") if k in entry}, "summary": summarise(recs, views, tau, blend, blend_from, hull, clip, _spaces(results)), "records": recs}
     finish(results, views, Path(args.out))
     return 0
 
@@ -403,7 +459,8 @@ def finish(results: dict[str, Any], views: list[int], out: Path) -> None:
     results_plot = {**results, "sets": {results["select"]["name"]: {"records": sel}, **results["sets"]}}
     plot(results_plot, views, out.with_suffix(".png"))
     print(
-        f"threshold {tau:.2f}, averaged with the prior from containment {blend_from:.2f} at weights " + " ".join(f"{v}v {w:.1f}" for v, w in blend.items())
+        f"threshold {tau:.2f}, averaged with the prior from containment {blend_from:.2f} at weights "
+        + " ".join(f"{v}v {w:.1f}{' (logits)' if _spaces(results).get(v) == 'logit' else ''}" for v, w in blend.items())
         + ", with the hull elsewhere at " + " ".join(f"{v}v {w:.1f}" for v, w in hull.items())
         + ", times the hull at " + " ".join(f"{v}v {w:.1f}" for v, w in results.get("hull_clip", {}).get("weights", {}).items())
         + f" (chosen on {results['select']['name']})"

@@ -519,3 +519,54 @@ def test_bench_prior_gate_chooses_the_hull_clip_last_and_spreads_weights_over_vi
     assert bpg.per_view({1: 0.7, 2: 0.5, 4: 0.2, 8: 0.1}) == (0.7, 0.5, 0.35, 0.2, 0.175, 0.15, 0.125, 0.1) and bpg.per_view({}) == ()
     cfg = bpg.chosen_config(LSMConfig(**SMALL, hull_input=True, prior_input=True), {"threshold": 0.6, "blend": {"containment": 0.7, "weights": {"1": 0.7, "2": 0.5}}, "hull_blend": {"weights": {"1": 0.0, "2": 0.2}}})
     assert (cfg.prior_gate, cfg.prior_blend, cfg.prior_blend_containment, cfg.hull_blend, cfg.hull_clip) == (0.6, (0.7, 0.5), 0.7, (0.0, 0.2), ())
+
+
+def test_prior_blend_logit_averages_logits_where_the_prior_is_averaged_in():
+    """``prior_blend_logit``: ``σ((1 − w)·logit(output) + w·logit(prior))`` on the samples ``prior_blend``
+    would average; one of the two per view count."""
+    from lsm_fusion.model import _LOGIT_EPS
+
+    with pytest.raises(ValueError, match="one average per view count"):
+        LSMConfig(**SMALL, prior_input=True, prior_blend=(0.5, 0.2), prior_blend_logit=(0.0, 0.4))
+    with pytest.raises(ValueError, match="prior_blend_logit"):
+        LSMConfig(**SMALL, prior_blend_logit=(0.5,))
+    base = LSMConfig(**SMALL, prior_input=True)
+    cfg = LSMConfig(**{**base.to_dict(), "prior_blend": [0.5, 0.0], "prior_blend_logit": [0.0, 0.4]})
+    assert LSMConfig.from_dict(cfg.to_dict()) == cfg and (cfg.blend_weight(2), cfg.blend_logit_weight(2), cfg.blend_logit_weight(5)) == (0.0, 0.4, 0.4)
+    torch.manual_seed(0)
+    model, mixed = LSMFusionNet(base).eval(), LSMFusionNet(cfg).eval()
+    mixed.load_state_dict(model.state_dict())
+    b = _batch(b=1, v=2)
+    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    prior = torch.rand(1, 32, 32, 32)
+    with torch.no_grad():
+        plain, out = model(*args, prior=prior), mixed(*args, prior=prior)
+    odds = lambda x: torch.logit(x.clamp(_LOGIT_EPS, 1 - _LOGIT_EPS))  # noqa: E731
+    torch.testing.assert_close(out.volume, torch.sigmoid(0.6 * odds(plain.volume) + 0.4 * odds(prior)), atol=1e-5, rtol=1e-4)
+    assert bool(out.prior_blended[0])
+
+
+def test_bench_prior_gate_chooses_logits_where_they_average_better():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("bench_prior_gate", Path(__file__).resolve().parents[1] / "scripts" / "bench_prior_gate.py")
+    bpg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bpg)
+    grid = np.array(bpg.BLEND_GRID)
+
+    def rec(v_best_logit: bool):
+        prob, logit = list(0.6 + 0.1 * grid * (1 - grid)), list(0.6 + (0.2 if v_best_logit else 0.05) * grid * (1 - grid))
+        return {"containment": 0.9, "with": 0.6, "without": 0.5, "blend": prob, "blend_logit": logit, "hull_with": [0.6] * 9, "hull_without": [0.5] * 9}
+
+    records = [{"views": {1: rec(False), 2: rec(True)}} for _ in range(4)]
+    choice = bpg.choose(records, [1, 2])
+    assert choice["blend"]["space"] == {"1": "probability", "2": "logit"} and choice["blend"]["weights"] == {"1": 0.5, "2": 0.5}
+    assert bpg.per_view_blend({1: 0.7, 2: 0.5, 4: 0.3, 8: 0.1}, {1: "probability", 2: "logit", 4: "logit", 8: "probability"}) == (
+        (0.7, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1),
+        (0.0, 0.5, 0.4, 0.3, 0.3, 0.3, 0.3, 0.0),
+    )
+    cfg = bpg.chosen_config(LSMConfig(**SMALL, hull_input=True, prior_input=True), choice)
+    assert cfg.prior_blend == (0.5, 0.0) and cfg.prior_blend_logit == (0.0, 0.5)
+    old = [{"views": {v: {k: x for k, x in r["views"][v].items() if k != "blend_logit"} for v in (1, 2)}} for r in records]
+    assert bpg.choose(old, [1, 2])["blend"]["space"] == {"1": "probability", "2": "probability"}  # older records: probabilities only
