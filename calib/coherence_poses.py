@@ -829,24 +829,18 @@ def _box_yaw(pts: Tensor) -> float:
     inner = pts[((pts >= lo) & (pts <= hi)).all(dim=1)]
     if len(inner) < 8:
         return 0.0
-    xz = inner[:, [0, 2]].double().numpy()
-    angle = math.radians(cv2.minAreaRect(xz.astype(np.float32))[2])
+    angle = math.radians(cv2.minAreaRect(inner[:, [0, 2]].numpy().astype(np.float32))[2])
     best = (math.inf, 0.0)
     for yaw in (angle, -angle):  # cv2's angle is in image axes; take the turn that makes the box tightest
-        q = xz @ _yaw_xz(yaw).T
-        area = float(np.ptp(q[:, 0]) * np.ptp(q[:, 1]))
+        q = inner.double() @ _yaw_matrix(yaw).double().T
+        area = float((q[:, 0].max() - q[:, 0].min()) * (q[:, 2].max() - q[:, 2].min()))
         if area < best[0] - 1e-12:
             best = (area, yaw)
     return (best[1] + math.pi / 4) % (math.pi / 2) - math.pi / 4  # the smallest such turn: quarter turns fit the same box
 
 
-def _yaw_xz(yaw: float) -> np.ndarray:
-    """The (x, z) block of the rotation about +Y by ``yaw`` (``x' = c·x + s·z``, ``z' = −s·x + c·z``)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, s], [-s, c]])
-
-
 def _yaw_matrix(yaw: float) -> Tensor:
+    """The rotation about +Y by ``yaw`` (``x' = c·x + s·z``, ``z' = −s·x + c·z``), float32."""
     c, s = math.cos(yaw), math.sin(yaw)
     return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float32)
 

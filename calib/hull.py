@@ -96,20 +96,29 @@ def footprint_samples(
     if not fractions or min(fractions) < 0:
         raise ValueError(f"fractions must be one or more values >= 0, got {tuple(fractions)}")
     coords = _mask_coords(masks.shape[0], K, R, t, image_size, points)
-    order = sorted(set(float(f) for f in fractions))
+    pixels = _footprint_pixels(masks, K, R, t, image_size, center, voxel_size)
     grown, current, radius = {}, masks, torch.zeros(masks.shape[0], dtype=torch.long, device=masks.device)
-    for f in order:
-        r = _footprint_radius(masks, K, R, t, image_size, center, voxel_size, f) if f > 0 else radius
+    for f in sorted(set(float(f) for f in fractions)):
+        r = _radius(pixels, f)
         current = _grow(current, r - radius)
         grown[f], radius = current, r
     return _sample(torch.cat([grown[float(f)] for f in fractions], dim=1), coords)
 
 
+def _footprint_pixels(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, center: Tensor, voxel_size: Tensor) -> Tensor:
+    """Per view ``(N,)``: a voxel's image footprint at the grid centre's depth, in mask pixels."""
+    z = (R.float() @ center.float().unsqueeze(-1)).squeeze(-1)[:, 2] + t.float()[:, 2]
+    return voxel_size.float() * K.float()[:, 0, 0].abs() / z.clamp_min(1e-6) * (masks.shape[-1] / image_size.float()[:, 0])
+
+
+def _radius(pixels: Tensor, fraction: float) -> Tensor:
+    """The max filter's radius ``(N,)`` for ``fraction`` of the footprint ``pixels`` (at most 32)."""
+    return torch.round(pixels * fraction).clamp(0, 32).long()
+
+
 def _footprint_radius(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size: Tensor, center: Tensor, voxel_size: Tensor, fraction: float) -> Tensor:
     """Per-view radius ``(N,)`` in mask pixels of ``fraction`` of a voxel's footprint at the grid centre's depth (at most 32)."""
-    z = (R.float() @ center.float().unsqueeze(-1)).squeeze(-1)[:, 2] + t.float()[:, 2]
-    pixels = voxel_size.float() * K.float()[:, 0, 0].abs() / z.clamp_min(1e-6) * (masks.shape[-1] / image_size.float()[:, 0])
-    return torch.round(pixels * fraction).clamp(0, 32).long()
+    return _radius(_footprint_pixels(masks, K, R, t, image_size, center, voxel_size), fraction)
 
 
 def _grow(masks: Tensor, radius: Tensor) -> Tensor:

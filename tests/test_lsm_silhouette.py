@@ -452,15 +452,21 @@ def test_hull_blend_averages_the_hull_in_where_the_prior_is_not():
     assert one_view.hull_blended is None  # weight 0 at one view
 
 
-def test_bench_prior_gate_chooses_the_hull_weight_where_the_prior_is_not_averaged_in():
-    """scripts/bench_prior_gate.py: on records where averaging with the hull helps the objects that
-    contradict the prior (and would hurt the others), the hull weight is chosen for those alone."""
+def _bench_prior_gate():
+    """scripts/bench_prior_gate.py as a module (its choosers on synthetic records)."""
     import importlib.util
     from pathlib import Path
 
     spec = importlib.util.spec_from_file_location("bench_prior_gate", Path(__file__).resolve().parents[1] / "scripts" / "bench_prior_gate.py")
-    bpg = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bpg)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_prior_gate_chooses_the_hull_weight_where_the_prior_is_not_averaged_in():
+    """scripts/bench_prior_gate.py: on records where averaging with the hull helps the objects that
+    contradict the prior (and would hurt the others), the hull weight is chosen for those alone."""
+    bpg = _bench_prior_gate()
     hw = bpg.HULL_BLEND_GRID
 
     def rec(containment, without, hull_gain):
@@ -506,12 +512,7 @@ def test_hull_clip_multiplies_the_output_with_the_touching_hull_last():
 
 
 def test_bench_prior_gate_chooses_the_hull_clip_last_and_spreads_weights_over_view_counts():
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location("bench_prior_gate", Path(__file__).resolve().parents[1] / "scripts" / "bench_prior_gate.py")
-    bpg = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bpg)
+    bpg = _bench_prior_gate()
     grid = np.array(bpg.CLIP_GRID)
     records = [{"views": {1: {"clip": list(0.5 + 0.1 * grid)}, 8: {"clip": list(0.8 - 0.2 * (grid - 0.3) ** 2)}}} for _ in range(3)]
     assert bpg.choose_clip(records, [1, 8]) == {1: 1.0, 8: 0.3}
@@ -547,12 +548,7 @@ def test_prior_blend_logit_averages_logits_where_the_prior_is_averaged_in():
 
 
 def test_bench_prior_gate_chooses_logits_where_they_average_better():
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location("bench_prior_gate", Path(__file__).resolve().parents[1] / "scripts" / "bench_prior_gate.py")
-    bpg = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bpg)
+    bpg = _bench_prior_gate()
     grid = np.array(bpg.BLEND_GRID)
 
     def rec(v_best_logit: bool):
