@@ -226,3 +226,33 @@ def test_plateau_schedule_halves_then_ends():
     again = LRSchedule(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=2.5e-4), Stage("s", 100, schedule="plateau", patience=2))
     again.load_state_dict(state)
     assert again.done and again.best == 0.3
+
+
+def test_weight_average_is_validated_saved_and_resumed(tiny_root, tmp_path):
+    """--ema: the average moves by (1 - decay) towards the trained weights at every step, also
+    across a resume; ``best`` is the average of its epoch, ``last`` the trained weights."""
+    from p2v.checkpoint import load_state
+    from p2v.train import Stage, train
+
+    out = tmp_path / "run"
+    raw, avg, bests = [], [], {}
+    for epochs in (1, 2, 3):  # one step per epoch, each epoch its own leg (a resume with a longer stage)
+        cfg = _cfg(tiny_root, out, stages=[Stage("single-view", epochs, 1, False, False, 3e-3, None)], steps_per_epoch=1, categories=["02933112"], ema_decay=0.5)
+        train(cfg, progress=False)
+        last = json.loads((out / "last.json").read_text())
+        raw.append(load_state(out / "last")[0])
+        ema = torch.load(out / last["state"], weights_only=True)["ema"]
+        assert int(ema["n_averaged"]) == epochs
+        avg.append({k.removeprefix("module."): v for k, v in ema.items() if k != "n_averaged"})
+        best = json.loads((out / "best.json").read_text())
+        bests[best["best_epoch"]] = (load_state(out / "best")[0], best["weights_average"])
+    floats = [k for k, v in raw[0].items() if v.is_floating_point()]
+    expected = [raw[0], {}, {}]
+    for i in (1, 2):
+        expected[i] = {k: 0.5 * expected[i - 1][k] + 0.5 * raw[i][k] for k in floats}
+    for i in range(3):
+        assert all(torch.allclose(avg[i][k], expected[i][k], atol=1e-6) for k in floats), f"epoch {i}"
+    assert any(not torch.allclose(avg[2][k], raw[2][k]) for k in floats)  # the average is not the trained weights
+    for epoch, (weights, info) in bests.items():
+        assert info == {"kind": "ema", "decay": 0.5, "steps": epoch + 1}
+        assert all(torch.allclose(weights[k].float(), avg[epoch][k].float(), atol=1e-6) for k in floats)

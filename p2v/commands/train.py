@@ -42,6 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--freeze", action=argparse.BooleanOptionalAction, default=True, help="freeze encoder/decoder in stage 2 (the author's prescription)")
     p.add_argument("--batch-size", type=int, default=32, help="global batch: under torchrun split evenly across the processes (a multiple of their number)")
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument(
+        "--ema", type=float, default=0.0, metavar="DECAY",
+        help="validate and save as best an exponential moving average of the weights with this decay per step (e.g. 0.99; default 0: off)",
+    )
     p.add_argument("--schedule", choices=["milestone", "plateau"], default="milestone", help="lr halved at 60%% of each stage (the paper's shape), or at plateaus of the val IoU; a stage then ends at its plateau (epochs are a cap)")
     p.add_argument("--patience", type=int, default=4, help="plateau schedule: epochs without a better val IoU before lr is halved")
     p.add_argument("--workers", type=int, default=2)
@@ -129,6 +133,7 @@ def config_from_args(args: argparse.Namespace):
         max_bad_fraction=args.max_bad_fraction,
         prior_model=args.prior_model if args.route == "calibrated" and args.prior_input else None,
         prior_dropout=args.prior_dropout,
+        ema_decay=args.ema,
     )
 
 

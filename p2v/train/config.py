@@ -56,6 +56,7 @@ class TrainConfig:
     max_bad_fraction: float = 0.01  # skip: stop once more than this fraction of a split is bad
     prior_model: str | None = None  # calibrated route with prior_input: the uncalibrated checkpoint of the prior ("bundled": Pix2Vox++/F)
     prior_dropout: float = 0.3  # calibrated route with prior_input: fraction of training samples without the prior
+    ema_decay: float = 0.0  # > 0: validate and save as "best" an exponential moving average of the weights (Polyak averaging), updated every step
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

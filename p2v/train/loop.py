@@ -150,13 +150,13 @@ def train(
     """
     run, loaded = _start(cfg, device, backbone_weights)
     start_stage, start_epoch = loaded["start_stage"], loaded["start_epoch"]
-    opt_state, sched_state = loaded["opt_state"], loaded["sched_state"]
+    resume_state = {k: loaded[k] for k in ("opt_state", "sched_state", "ema_state")} if loaded["opt_state"] is not None else None
     if start_epoch >= cfg.stages[start_stage].epochs:
-        start_stage, start_epoch, opt_state, sched_state = start_stage + 1, 0, None, None
+        start_stage, start_epoch, resume_state = start_stage + 1, 0, None
     run.global_epoch = sum(s.epochs for s in cfg.stages[:start_stage]) + start_epoch
     for si in range(start_stage, len(cfg.stages)):
         resumed = si == start_stage
-        _run_stage(run, si, start_epoch if resumed else 0, opt_state if resumed else None, sched_state if resumed else None, progress)
+        _run_stage(run, si, start_epoch if resumed else 0, resume_state if resumed else None, progress)
     if run.ranks.distributed:
         import torch.distributed as dist
 
@@ -344,8 +344,26 @@ def _stage_data(run: _Run, si: int, stage: Stage, progress: bool):
     return run.train_set
 
 
-def _run_stage(run: _Run, si: int, first_epoch: int, opt_state, sched_state, progress: bool) -> None:
-    """One stage of the schedule from ``first_epoch``: optimizer, learning rate, epochs, checkpoints."""
+def make_ema(model: nn.Module, decay: float):
+    """The exponential moving average of ``model``'s weights and BatchNorm statistics
+    (``torch.optim.swa_utils.AveragedModel``; its first update copies the weights), or None for ``decay`` 0."""
+    if not decay:
+        return None
+    if not 0.0 < decay < 1.0:
+        raise P2VError(f"the weight average's decay must lie in (0, 1), got {decay}")
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    return AveragedModel(unwrap(model), multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+
+
+def _run_stage(run: _Run, si: int, first_epoch: int, resume_state: dict[str, Any] | None, progress: bool) -> None:
+    """One stage of the schedule from ``first_epoch``: optimizer, learning rate, weight average, epochs, checkpoints.
+
+    With ``cfg.ema_decay`` the model that is validated and saved as ``best`` is the running
+    average of the weights (one per stage, from the stage's first step); ``last`` keeps the
+    trained weights with the average beside them in the training state, so a resume goes on
+    with both.
+    """
     from tqdm import tqdm
 
     cfg, stage = run.cfg, run.cfg.stages[si]
@@ -359,18 +377,22 @@ def _run_stage(run: _Run, si: int, first_epoch: int, opt_state, sched_state, pro
         net = wrap_ddp(run.model, run.device, _bypassed_parameters(run.model, stage), torch.bfloat16 if run.use_bf16 else None)
     opt = torch.optim.Adam(params, lr=stage.lr, betas=(0.9, 0.999))
     sched = LRSchedule(opt, stage)
-    if opt_state is not None:
-        opt.load_state_dict(opt_state)
-        sched.load_state_dict(sched_state)
+    ema = make_ema(run.model, cfg.ema_decay)
+    if resume_state is not None:
+        opt.load_state_dict(resume_state["opt_state"])
+        sched.load_state_dict(resume_state["sched_state"])
+        if ema is not None and resume_state.get("ema_state") is not None:
+            ema.load_state_dict(resume_state["ema_state"])
+    scored = run.model if ema is None else ema.module
     data = _stage_data(run, si, stage, progress)
     is_last_stage = si == len(cfg.stages) - 1
     for epoch in range(first_epoch, stage.epochs):
-        loss, seen, seconds = _run_epoch(run, net, opt, stage, data, epoch, progress)
+        loss, seen, seconds = _run_epoch(run, net, opt, stage, data, epoch, progress, ema)
         run.samples_seen += int(seen)
         val_iou = float("nan")
         if run.val_set is not None and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == stage.epochs):
             val_iou = validate_sharded(
-                run.model,
+                scored,
                 run.route,
                 run.val_set,
                 cfg.batch_size,
@@ -407,7 +429,7 @@ def _run_stage(run: _Run, si: int, first_epoch: int, opt_state, sched_state, pro
             )
             if ends:
                 tqdm.write(f"[{stage.name}] validation IoU at its plateau with lr {lr_used:.2e}: the stage ends after epoch {epoch + 1}")
-            _record_epoch(run, si, stage, epoch, row, opt, sched, is_best, ends)
+            _record_epoch(run, si, stage, epoch, row, opt, sched, ema, is_best, ends)
         run.global_epoch += 1
         if ends:
             run.global_epoch += stage.epochs - epoch - 1
@@ -415,7 +437,7 @@ def _run_stage(run: _Run, si: int, first_epoch: int, opt_state, sched_state, pro
 
 
 def _run_epoch(
-    run: _Run, net: nn.Module, opt: torch.optim.Optimizer, stage: Stage, data, epoch: int, progress: bool
+    run: _Run, net: nn.Module, opt: torch.optim.Optimizer, stage: Stage, data, epoch: int, progress: bool, ema=None
 ) -> tuple[float, float, float]:
     """The steps of one epoch; returns the mean loss and the samples seen (over all ranks) and the seconds."""
     from tqdm import tqdm
@@ -443,6 +465,8 @@ def _run_epoch(
         opt.zero_grad(set_to_none=True)
         res.loss.backward()
         opt.step()
+        if ema is not None:
+            ema.update_parameters(unwrap(run.model))
         b = batch["voxels"].shape[0]
         seen += b
         loss_sum += float(res.loss.detach()) * b
@@ -454,9 +478,9 @@ def _run_epoch(
 
 
 def _record_epoch(
-    run: _Run, si: int, stage: Stage, epoch: int, row: dict[str, Any], opt, sched: LRSchedule, is_best: bool, ends: bool
+    run: _Run, si: int, stage: Stage, epoch: int, row: dict[str, Any], opt, sched: LRSchedule, ema, is_best: bool, ends: bool
 ) -> None:
-    """Rank 0: the log row, the resumable checkpoint, and ``best`` when the epoch is the best."""
+    """Rank 0: the log row, the resumable checkpoint, and ``best`` (the weight average, with one) when the epoch is the best."""
     import csv
 
     from p2v.checkpoint import save_checkpoint
@@ -478,6 +502,10 @@ def _record_epoch(
         "curve": run.curve,
     }
     if (epoch + 1) % run.cfg.checkpoint_every == 0 or epoch + 1 == stage.epochs or ends:
-        save_training_state(run.out, run.global_epoch, run.model, meta, {"optimizer": opt.state_dict(), "scheduler": sched.state_dict()})
+        state = {"optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
+        if ema is not None:
+            state["ema"] = ema.state_dict()
+        save_training_state(run.out, run.global_epoch, run.model, meta, state)
     if is_best:
-        save_checkpoint(run.out / "best", run.model, meta)
+        best_meta = meta if ema is None else {**meta, "weights_average": {"kind": "ema", "decay": run.cfg.ema_decay, "steps": int(ema.n_averaged)}}
+        save_checkpoint(run.out / "best", run.model if ema is None else ema.module, best_meta)

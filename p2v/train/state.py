@@ -116,7 +116,7 @@ def _load_resume(cfg: TrainConfig, out: Path, model: nn.Module) -> dict[str, Any
     from p2v.checkpoint import load_state, sha256_file
 
     found: dict[str, Any] = dict(start_stage=0, start_epoch=0, best_iou=-1.0, best_epoch=-1, resumed=False, samples_seen=0, legs=[])
-    found.update(opt_state=None, sched_state=None)
+    found.update(opt_state=None, sched_state=None, ema_state=None)
     if not (cfg.resume and (out / "last.json").exists()):
         return found
     state, meta = load_state(out / "last")
@@ -134,6 +134,7 @@ def _load_resume(cfg: TrainConfig, out: Path, model: nn.Module) -> dict[str, Any
         best_epoch=meta.get("best_epoch", -1),
         opt_state=train_state["optimizer"],
         sched_state=train_state["scheduler"],
+        ema_state=train_state.get("ema"),
         resumed=True,
         samples_seen=int(meta.get("samples_seen", 0)),
         legs=list(meta.get("legs", [])),
