@@ -19,12 +19,13 @@ from p2v.grid import GridPlacement
 from p2v.synth import make_object, resolve_categories, resolve_category, voxelize
 from p2v.synth.categories import ALL_CATEGORIES, CATEGORIES, KNOWN_CATEGORIES, SYNSET_NAMES, TAXONOMY_NAMES
 from p2v.synth.command import build_config
-from p2v.synth.families import FAMILIES, FAMILY_GENERATORS, GEOMETRY_FAMILIES, OOD_FAMILIES
+from p2v.synth.families import FAMILIES, FAMILY_GENERATORS, GEOMETRY_FAMILIES, OOD_FAMILIES, VALIDATION_FAMILIES
 from p2v.synth.presets import RenderConfig, object_tasks, split_json
 from p2v.synth.textures import KINDS, OOD_KINDS, random_texture
 
 GEOMETRY = {"90000001": "geo-compose", "90000002": "geo-thin", "90000003": "geo-concave", "90000004": "geo-holes", "90000005": "geo-blobs"}
 OOD = {"90000101": "ood-knots"}
+VALIDATION = {"90000201": "val-clusters"}
 SEEDS = (0, 1, 2, 3, 4, 5)
 GRID = GridPlacement(32, (-0.5, -0.5, -0.5), 1.0)
 
@@ -85,8 +86,9 @@ def test_euler_characteristic_and_hull_fill_of_known_shapes():
 
 
 def test_family_ids_names_and_keywords():
-    assert dict(GEOMETRY_FAMILIES) == GEOMETRY and dict(OOD_FAMILIES) == OOD
-    assert FAMILIES == GEOMETRY_FAMILIES + OOD_FAMILIES and set(FAMILY_GENERATORS) == set(GEOMETRY) | set(OOD)
+    assert dict(GEOMETRY_FAMILIES) == GEOMETRY and dict(OOD_FAMILIES) == OOD and dict(VALIDATION_FAMILIES) == VALIDATION
+    assert FAMILIES == GEOMETRY_FAMILIES + OOD_FAMILIES + VALIDATION_FAMILIES
+    assert set(FAMILY_GENERATORS) == set(GEOMETRY) | set(OOD) | set(VALIDATION)
     for sid, _ in FAMILIES:
         assert len(sid) == 8 and sid.isdigit() and not sid.startswith("0")  # ShapeNet's synsets all start with 0
     # The ShapeNet lists are untouched; the families live beside them.
@@ -94,6 +96,7 @@ def test_family_ids_names_and_keywords():
     assert KNOWN_CATEGORIES == ALL_CATEGORIES + FAMILIES and TAXONOMY_NAMES == dict(KNOWN_CATEGORIES)
     assert resolve_categories("geometry") == tuple(GEOMETRY)
     assert resolve_categories(" OOD ") == tuple(OOD)
+    assert resolve_categories("validation") == tuple(VALIDATION)
     assert resolve_categories("all,geometry") == tuple(s for s, _ in CATEGORIES) + tuple(GEOMETRY)
     assert resolve_category("geo-holes") == resolve_category("90000004") == "90000004"
     assert build_config(_args(categories="all,geometry")).synsets == tuple(s for s, _ in CATEGORIES) + tuple(GEOMETRY)
@@ -112,7 +115,7 @@ def test_family_ids_names_and_keywords():
 @pytest.fixture(scope="module")
 def family_objects() -> dict[str, list]:
     """Objects of every family for :data:`SEEDS`."""
-    return {sid: [make_object(sid, seed) for seed in SEEDS] for sid in list(GEOMETRY) + list(OOD)}
+    return {sid: [make_object(sid, seed) for seed in SEEDS] for sid in list(GEOMETRY) + list(OOD) + list(VALIDATION)}
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +124,7 @@ def family_voxels(family_objects) -> dict[str, list[np.ndarray]]:
     return {sid: [voxelize(obj, GRID) for obj in objs] for sid, objs in family_objects.items()}
 
 
-@pytest.mark.parametrize("synset", list(GEOMETRY) + list(OOD))
+@pytest.mark.parametrize("synset", list(GEOMETRY) + list(OOD) + list(VALIDATION))
 def test_family_objects_are_normalised_connected_and_vary(synset, family_objects, family_voxels):
     extents = []
     for seed, obj, occ in zip(SEEDS, family_objects[synset], family_voxels[synset], strict=True):
@@ -138,6 +141,12 @@ def test_family_objects_are_normalised_connected_and_vary(synset, family_objects
     assert np.ptp(np.array(extents), axis=0).max() > 0.05  # seeds give different shapes
     a, b = make_object(synset, 7), make_object(synset, 7)
     assert np.array_equal(a.vertices, b.vertices)  # deterministic
+
+
+def test_validation_family_has_gaps_its_silhouettes_hide(family_voxels):
+    """Spikes and overhangs: the shapes fill little of their convex hull."""
+    fills = [hull_fill(occ) for occ in family_voxels["90000201"]]
+    assert np.median(fills) < 0.6, fills
 
 
 def test_concave_family_is_concave(family_voxels):
@@ -174,7 +183,7 @@ def test_kept_out_texture_kinds_only_on_the_ood_family(family_objects):
     assert not set(OOD_KINDS) & set(KINDS)
     rng = np.random.default_rng(0)
     assert {random_texture(rng).kind for _ in range(300)} == set(KINDS)  # what the categories draw
-    seen_train = {t.kind for sid in GEOMETRY for obj in family_objects[sid] for t in obj.texture_list}
+    seen_train = {t.kind for sid in list(GEOMETRY) + list(VALIDATION) for obj in family_objects[sid] for t in obj.texture_list}
     seen_train |= {t.kind for sid in ("03001627", "02808440") for t in make_object(sid, 0).texture_list}
     assert seen_train <= set(KINDS) and len(seen_train) >= 5
     seen_ood = {t.kind for obj in family_objects["90000101"] for t in obj.texture_list}
@@ -247,3 +256,10 @@ def test_tiny_geometry_render_writes_the_r2n2_layout(tmp_path):
             occ, _ = read_binvox(out / "ShapeNetVox32" / sid / m / "model.binvox")
             assert occ.shape == (32, 32, 32) and occ.sum() > 0
     assert not (out / "ShapeNetRenderingHR").exists()
+
+
+def test_validation_family_goes_to_the_val_split_only():
+    cfg = RenderConfig(synsets=("02933112", "90000201"), objects_per_category=10, views=2, hr_size=0)
+    split = {e["taxonomy_id"]: e for e in split_json(cfg, object_tasks(cfg))}
+    assert (len(split["90000201"]["train"]), len(split["90000201"]["val"]), len(split["90000201"]["test"])) == (0, 10, 0)
+    assert (len(split["02933112"]["train"]), len(split["02933112"]["val"]), len(split["02933112"]["test"])) == (7, 1, 2)

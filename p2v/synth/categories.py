@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from p2v.errors import P2VError
-from p2v.synth.families import FAMILIES, FAMILY_GENERATORS, GEOMETRY_FAMILIES, OOD_FAMILIES, family_texture
+from p2v.synth.families import FAMILIES, FAMILY_GENERATORS, GEOMETRY_FAMILIES, OOD_FAMILIES, VALIDATION_FAMILIES, family_texture
 from p2v.synth.shapes import Box, Capsule, Ellipsoid, Frustum, Primitive, ProceduralObject, Torus, frame_from_y, rotation
 from p2v.synth.textures import random_texture
 
@@ -70,13 +70,15 @@ _ALIASES = {
     "tub": "02808440",
 }
 # Keywords of :func:`resolve_categories`: the default 13, the held-out 5, the geometry
-# families (training) and the out-of-distribution family (evaluation only).
+# families (training), the out-of-distribution family (evaluation only) and the validation
+# family (choices on a validation split only).
 CATEGORY_SETS = {
     "all": CATEGORIES,
     "heldout": HELDOUT_CATEGORIES,
     "held-out": HELDOUT_CATEGORIES,
     "geometry": GEOMETRY_FAMILIES,
     "ood": OOD_FAMILIES,
+    "validation": VALIDATION_FAMILIES,
 }
 SYNSET_NAMES = dict(ALL_CATEGORIES)  # the ShapeNet categories only
 KNOWN_CATEGORIES: list[tuple[str, str]] = ALL_CATEGORIES + FAMILIES  # every renderable class, in data-set order

@@ -27,6 +27,15 @@ Out-of-distribution family, kept out of training (``p2v render --categories ood`
   as tubes of capsules; textured only with :data:`p2v.synth.textures.OOD_KINDS` ("wood"
   rings and "lines"), texture kinds no training object ever gets.
 
+Validation family, kept out of training and of every test set (``p2v render --categories
+validation``): a kind no model learnt, for choices made on a validation split (what to average
+with the hull, the prior) to see what they cost on shapes outside the training distribution:
+
+* ``90000201`` **val-clusters**: crystal clusters (prisms with pointed tips fanning out of a
+  base), urchins (tapered spikes out of a ball), jacks (crossed rods with balls at the ends)
+  and towers of slabs turned against each other: spikes and overhangs whose gaps the
+  silhouettes do not show. Textured like the training families.
+
 Like the category generators, every family draws in rough metric units and
 :func:`p2v.synth.categories.make_object` normalises the result (bounding-box diagonal 1,
 centred). Parts are grouped; every group gets a texture from :func:`family_texture` (the
@@ -60,7 +69,8 @@ GEOMETRY_FAMILIES: list[tuple[str, str]] = [
     ("90000005", "geo-blobs"),
 ]
 OOD_FAMILIES: list[tuple[str, str]] = [("90000101", "ood-knots")]
-FAMILIES: list[tuple[str, str]] = GEOMETRY_FAMILIES + OOD_FAMILIES
+VALIDATION_FAMILIES: list[tuple[str, str]] = [("90000201", "val-clusters")]
+FAMILIES: list[tuple[str, str]] = GEOMETRY_FAMILIES + OOD_FAMILIES + VALIDATION_FAMILIES
 
 # --------------------------------------------------------------------------- fast meshes
 
@@ -680,6 +690,65 @@ def ood_knots(P: Parts) -> None:
     rotate_all(P, random_rotation(P))
 
 
+# --------------------------------------------------------------------------- validation
+
+
+def _spread_directions(P: Parts, n: int, max_angle: float) -> list[np.ndarray]:
+    """``n`` unit vectors within ``max_angle`` (radians) of +Y, spread by a jittered golden spiral."""
+    out = []
+    for k in range(n):
+        cos_t = 1 - (1 - math.cos(max_angle)) * (k + P.u(0.2, 0.8)) / n
+        phi = k * math.pi * (3 - math.sqrt(5)) + P.u(-0.3, 0.3)
+        sin_t = math.sqrt(max(1 - cos_t * cos_t, 0.0))
+        out.append(np.array([sin_t * math.cos(phi), cos_t, sin_t * math.sin(phi)]))
+    return out
+
+
+def val_clusters(P: Parts) -> None:
+    """Crystal clusters, urchins, jacks and towers of turned slabs: spikes and overhangs."""
+    kind = P.pick(["crystals", "urchin", "jack", "tower"])
+    if kind == "crystals":
+        P.ellipsoid([0, 0, 0], [P.u(0.25, 0.45), P.u(0.08, 0.15), P.u(0.25, 0.45)], "base")
+        for k, d in enumerate(_spread_directions(P, int(P.rng.integers(5, 13)), P.u(0.35, 1.2))):
+            w, length = P.u(0.07, 0.16), P.u(0.4, 1.1)
+            R = frame_from_y(d) @ rotation([0, 1, 0], P.u(0, math.pi))
+            P.box(d * length / 2, [w, length, w * P.u(0.6, 1.0)], f"prism{k % 3}", R=R)
+            P.cone(d * length, d * (length + w * P.u(0.8, 2.0)), w * 0.55, w * 0.08, f"prism{k % 3}")
+    elif kind == "urchin":
+        r = P.u(0.2, 0.35)
+        P.sphere([0, 0, 0], r, "body")
+        for k, d in enumerate(_spread_directions(P, int(P.rng.integers(8, 21)), math.pi)):
+            length = r + P.u(0.3, 0.8)
+            P.cone(d * r * 0.5, d * length, P.u(0.05, 0.1), P.u(0.02, 0.04), f"spike{k % 2}")
+    elif kind == "jack":
+        R0 = random_rotation(P)
+        n_axes = int(P.rng.integers(3, 5))
+        axes = [np.eye(3)[i] for i in range(3)] + [_unit(np.ones(3))]
+        for k in range(n_axes):
+            d = _unit(R0 @ axes[k] + 0.25 * _random_direction(P))
+            half, rad = P.u(0.5, 0.9), P.u(0.05, 0.11)
+            P.capsule(-d * half, d * half, rad, f"rod{k % 2}")
+            for end in (-1, 1):
+                P.sphere(end * d * half, rad * P.u(1.4, 2.4), "balls")
+    else:  # tower of slabs, each turned about +Y and shifted against the one below
+        # Centres move by at most 0.08 per axis: the midpoint of two neighbours lies within
+        # both slabs (half sizes ≥ 0.075), so the tower stays one piece, posts included.
+        y, n = 0.0, int(P.rng.integers(4, 9))
+        c = np.zeros(3)
+        for k in range(n):
+            h = P.u(0.06, 0.18)
+            P.box([c[0], y + h / 2, c[2]], [P.u(0.3, 0.9), h, P.u(0.15, 0.5)], f"slab{k % 3}", R=rotation([0, 1, 0], P.u(0, math.pi)))
+            y += h
+            step = np.array([P.u(-0.08, 0.08), 0.0, P.u(-0.08, 0.08)])
+            if k < n - 1 and P.chance(0.5):  # a post between slabs: a gap under the next one
+                post, m = P.u(0.1, 0.3), c + step / 2
+                P.cyl([m[0], y - 0.01, m[2]], [m[0], y + post + 0.01, m[2]], P.u(0.05, 0.1), "posts")
+                y += post
+            c = c + step
+    if P.chance(0.6):
+        rotate_all(P, random_rotation(P))
+
+
 def _with_fast_meshes(gen: Callable[[Parts], None]) -> Callable[[Parts], None]:
     def run(P: Parts) -> None:
         gen(P)
@@ -698,6 +767,7 @@ FAMILY_GENERATORS: dict[str, Callable[[Parts], None]] = {
         ("90000004", geo_holes),
         ("90000005", geo_blobs),
         ("90000101", ood_knots),
+        ("90000201", val_clusters),
     )
 }
 OOD_SYNSETS = frozenset(s for s, _ in OOD_FAMILIES)

@@ -68,6 +68,7 @@ from p2v.errors import P2VError
 from p2v.grid import GridPlacement
 from p2v.io import atomic_path, write_json, write_text
 from p2v.synth.categories import CATEGORIES, KNOWN_CATEGORIES, OFFICIAL_NAMES, TAXONOMY_NAMES, make_object
+from p2v.synth.families import VALIDATION_FAMILIES
 from p2v.synth.profiling import phase
 from p2v.synth.raycast import Light, box_downsample, random_light, render_linear, render_with_copy, to_rgba8
 from p2v.synth.shapes import Box, ProceduralObject, rotation, voxelize
@@ -148,7 +149,8 @@ def shard_tasks(tasks: list[ObjectTask], shard: tuple[int, int]) -> list[ObjectT
 
 
 def split_json(config: RenderConfig, tasks: list[ObjectTask]) -> list[dict]:
-    """The official split format: per category train/val/test model ids (70/10/20 by object).
+    """The official split format: per category train/val/test model ids (70/10/20 by object;
+    a validation-only family, :data:`p2v.synth.families.VALIDATION_FAMILIES`, all in val).
 
     No ``baseline`` key: the official ShapeNet.json has ``1-view`` … ``5-view`` numbers there,
     and the official test loop prints ``baseline['%d-view' % n]`` whenever the key exists
@@ -158,8 +160,8 @@ def split_json(config: RenderConfig, tasks: list[ObjectTask]) -> list[dict]:
     for synset in dict.fromkeys(t.synset for t in tasks):
         ids = [t.model_id for t in tasks if t.synset == synset]
         n = len(ids)
-        n_val = int(round(SPLIT_FRACTIONS[1] * n))
-        n_test = int(round(SPLIT_FRACTIONS[2] * n))
+        n_val = n if synset in VALIDATION_SYNSETS else int(round(SPLIT_FRACTIONS[1] * n))
+        n_test = n - n_val if synset in VALIDATION_SYNSETS else int(round(SPLIT_FRACTIONS[2] * n))
         n_train = n - n_val - n_test
         perm = np.random.default_rng(np.frombuffer(_key("split", config.seed, synset)[:16], np.uint32).tolist()).permutation(n)
         chosen = [ids[i] for i in perm]
@@ -173,6 +175,9 @@ def split_json(config: RenderConfig, tasks: list[ObjectTask]) -> list[dict]:
             }
         )
     return out
+
+
+VALIDATION_SYNSETS = frozenset(s for s, _ in VALIDATION_FAMILIES)
 
 
 @functools.lru_cache(maxsize=8)
