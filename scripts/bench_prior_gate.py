@@ -9,7 +9,9 @@ both IoUs@0.3.
 
 The gate threshold (``LSMConfig.prior_gate``: the prior is used only when its containment
 reaches it) is chosen on the ``--select`` set alone (a validation split of the training
-data: categories and shape families the model trained on) as the value that maximises the
+data: categories and shape families the model trained on; with it, pooled, a kind no model
+learnt, ``p2v render --categories validation``, so that the choices see what they cost on
+shapes outside the training distribution) as the value that maximises the
 mean IoU over its view counts; the other sets only report what that threshold gives them
 beside always, never and the per-object oracle. Inputs only: containment needs no ground
 truth.
@@ -24,7 +26,8 @@ weight ``c`` of ``output·(1 − c + c·hull)`` with the highest mean IoU is cho
 is reconstructed with the choices once more and reports the result with and without it.
 
     python scripts/bench_prior_gate.py --checkpoint p2v/weights/lsm-ctx-fusion-32 \\
-        --select data/train:val --sets cats=data/eval_cats heldout=data/eval_heldout ood=data/eval_ood \\
+        --select data/train:val data/val_clusters:val --select-max-objects-per-category 3 16 \\
+        --sets cats=data/eval_cats heldout=data/eval_heldout ood=data/eval_ood \\
         --views 1 2 3 4 5 8 --out docs/results/prior_gate
 
 Writes ``OUT.json`` (per set and view count: means with, without, gated and oracle; the share
@@ -345,11 +348,15 @@ def plot(results: dict[str, Any], views: list[int], path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", default=None, help="calibrated checkpoint with prior_input and hull_input (default: the bundled one)")
-    ap.add_argument("--select", required=True, help="ROOT[:SPLIT] the threshold is chosen on (default split: val)")
+    ap.add_argument(
+        "--select", required=True, nargs="+", metavar="ROOT[:SPLIT]",
+        help="the set(s) every choice is made on (default split: val), their objects pooled: e.g. the training data's validation split"
+        " and a validation-only kind no model learnt (p2v render --categories validation)",
+    )
     ap.add_argument("--sets", nargs="*", default=[], help="NAME=ROOT[:SPLIT] sets reported with that threshold (default split: test)")
     ap.add_argument("--views", type=int, nargs="+", default=[1, 2, 3, 4, 5, 8])
     ap.add_argument("--max-objects-per-category", type=int, default=None)
-    ap.add_argument("--select-max-objects-per-category", type=int, default=6)
+    ap.add_argument("--select-max-objects-per-category", type=int, nargs="+", default=[6], metavar="N", help="one for all --select sets, or one per set")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", required=True, help="output stem (OUT.json, OUT.png)")
     ap.add_argument("--prior-views", type=int, default=None, help="LSMConfig.prior_views to measure with (default: the checkpoint's)")
@@ -382,20 +389,30 @@ def main(argv: list[str] | None = None) -> int:
     model = inference_model(net, "cpu", bf16=False)
     prior = UncalibratedPrior(None, "cpu")
     t0 = time.perf_counter()
-    sel_root, sel_split = _parse_root(args.select, "val")
-    sel = measure(model, prior, sel_root, sel_split, args.views, args.select_max_objects_per_category)
+    caps = args.select_max_objects_per_category
+    if len(caps) not in (1, len(args.select)):
+        raise SystemExit(f"--select-max-objects-per-category: give one number or one per --select set ({len(args.select)})")
+    select = [(*_parse_root(spec, "val"), cap) for spec, cap in zip(args.select, caps * len(args.select) if len(caps) == 1 else caps)]
+    parts = [measure(model, prior, root, split, args.views, cap) for root, split, cap in select]
+    sel = [r for part in parts for r in part]
     results: dict[str, Any] = {"checkpoint": args.checkpoint or "bundled", "machine": describe(), "views": args.views, "prior_views": model.config.prior_views, **choose(sel, args.views)}
     # Last, the factor with the hull, on the outputs of the model with those choices.
     final = chosen_config(model.config, results)
-    again = measure(model, prior, sel_root, sel_split, args.views, args.select_max_objects_per_category, final=final, only_final=True)
+    again = [r for root, split, cap in select for r in measure(model, prior, root, split, args.views, cap, final=final, only_final=True)]
     for r, f in zip(sel, again):
         for v in args.views:
             r["views"][v]["clip"] = f["views"][v]["clip"]
     clip = choose_clip(sel, args.views)
     results["hull_clip"] = {"weights": {str(v): w for v, w in clip.items()}, "grid": list(CLIP_GRID)}
     tau, blend, blend_from, hull = _summary_args(results)
+    spaces = _spaces(results)
     results |= {
-        "select": {"name": f"{Path(sel_root).name}:{sel_split}", "summary": summarise(sel, args.views, tau, blend, blend_from, hull, clip, _spaces(results)), "records": sel},
+        "select": {
+            "name": "+".join(f"{Path(root).name}:{split}" for root, split, _ in select),
+            "summary": summarise(sel, args.views, tau, blend, blend_from, hull, clip, spaces),
+            "parts": {f"{Path(root).name}:{split}": {"objects": len(part), "summary": summarise(part, args.views, tau, blend, blend_from, hull, clip, spaces)} for (root, split, _), part in zip(select, parts)},
+            "records": sel,
+        },
         "sets": {},
         "note": "IoU@0.3, data set's cameras; containment = prior mass inside the visual hull of the silhouettes (inputs only)",
     }
