@@ -15,7 +15,7 @@ def register(subparsers) -> None:
         "render",
         help="render a procedural ShapeNet-style data set (R2N2 layout or Things3D protocol)",
         description="Render procedural objects of the 13 ShapeNet categories (or of 5 held-out ones: --categories heldout, "
-        "or of shape families that teach geometry: --categories geometry, ood) with voxels, cameras and split files. Output is deterministic from --seed, whatever --workers and --shard.",
+        "or of shape families that teach geometry: --categories geometry, ood, validation) with voxels, cameras and split files. Output is deterministic from --seed, whatever --workers and --shard.",
     )
     p.add_argument("--preset", default="r2n2", help="r2n2 (ShapeNetRendering/ShapeNetVox32 layout) or things3d (default r2n2)")
     p.add_argument("--out", required=True, help="output folder")
@@ -25,7 +25,8 @@ def register(subparsers) -> None:
         help="comma-separated synset ids, names or keywords: 'all' (the 13 R2N2 categories, the default), "
         "'heldout' (bathtub, bed, bottle, guitar, mug: categories the models never see, for transfer tests), "
         "'geometry' (5 training shape families: geo-compose, geo-thin, geo-concave, geo-holes, geo-blobs), "
-        "'ood' (ood-knots: a shape and texture family kept out of training); combine them, e.g. all,geometry",
+        "'ood' (ood-knots: a shape and texture family kept out of training), "
+        "'validation' (val-clusters: a shape family for validation alone, every object in the val split); combine them, e.g. all,geometry",
     )
     p.add_argument("--objects-per-category", type=int, default=10, metavar="N", help="objects per category (default 10)")
     p.add_argument("--views", type=int, default=24, metavar="N", help="views per object (default 24)")
