@@ -121,6 +121,9 @@ class CoherencePoseOptions:
             where most made objects have their box; +0.01–0.03 IoU@0.3 on these poses.
         seed: random insertion orders.
         min_views: fewer views than this is an error (at least 2).
+        workers: threads that run the independent searches (the coarse hypotheses, then the
+            refinements) side by side; 0: torch's thread count. Same result with any number:
+            every search is deterministic and its inputs are drawn before any runs.
     """
 
     elevation_range_deg: tuple[float, float] = (0.0, 50.0)
@@ -152,6 +155,7 @@ class CoherencePoseOptions:
     align_yaw: bool = True
     seed: int = 0
     min_views: int = 2
+    workers: int = 0
 
     def elevations(self) -> tuple[float, ...]:
         """The elevations (degrees) of the coarse scans."""
@@ -335,9 +339,13 @@ def _prepare(masks: Tensor, K: Tensor, options: CoherencePoseOptions, ray_size: 
     return _Views(flat, dt[:, None], f, c, dirs, valid, count, size, cap)
 
 
-def _lookup(views: _Views, j: int, points: Tensor, R: Tensor, t: Tensor, step: Tensor | None = None) -> Tensor:
+def _lookup(views: _Views, j: int | Tensor, points: Tensor, R: Tensor, t: Tensor, step: Tensor | None = None) -> Tensor:
     """Capped miss ``(…, N, D)`` in [0, 1] of world points ``(…, 3, N, D)`` (coordinates first)
     against view ``j``'s mask under ``R (…, 3, 3), t (…, 3)`` (nearest pixel).
+
+    ``j`` may also be a tensor ``(O,)`` of views: then ``R`` and ``t`` carry them as their
+    leading dimension (``(O, …, 3, 3)``, ``(O, …, 3)``) and so does the result: one call for
+    several views (the search's cost is the number of tensor operations, not their size).
 
     ``step`` (``(…, 3, N, 1)`` or ``(…, 3, N, D)``): the world offset from each point to the next
     depth sample of its ray. A ray's samples are discrete: the miss is reduced by half the sample
@@ -353,13 +361,23 @@ def _lookup(views: _Views, j: int, points: Tensor, R: Tensor, t: Tensor, step: T
     x, y, z = cam.unflatten(-1, (n, d)).unbind(-3)
     inv = z.clamp_min(1e-6).reciprocal_()
     size = views.size
-    f0, f1 = float(views.f[j, 0]), float(views.f[j, 1])
+    if isinstance(j, int):
+        f0, f1, c0, c1 = float(views.f[j, 0]), float(views.f[j, 1]), float(views.c[j, 0]) + 1.0, float(views.c[j, 1]) + 1.0
+        table, offset = views.dt[j], None
+    else:  # per-view constants broadcast along the leading dimension; one table of all views
+        shape = (-1,) + (1,) * (x.dim() - 1)
+        f0, f1 = views.f[j, 0].view(shape), views.f[j, 1].view(shape)
+        c0, c1 = (views.c[j, 0] + 1.0).view(shape), (views.c[j, 1] + 1.0).view(shape)
+        table, offset = views.dt.view(-1), (j * views.dt.shape[1]).view(shape)
     xn, yn = x * inv, y * inv
     # pixel + 1 in the padded table; points behind the camera are sent to the border
-    u = (xn * f0).add_(float(views.c[j, 0]) + 1.0).floor_().clamp_(0, size + 1)
-    idx = (yn * f1).add_(float(views.c[j, 1]) + 1.0).floor_().clamp_(0, size + 1).mul_(size + 2).add_(u)
+    u = (xn * f0).add_(c0).floor_().clamp_(0, size + 1)
+    idx = (yn * f1).add_(c1).floor_().clamp_(0, size + 1).mul_(size + 2).add_(u)
     idx.masked_fill_(z <= 1e-6, 0.0)
-    miss = views.dt[j][idx.long()]
+    idx = idx.long()
+    if offset is not None:
+        idx += offset
+    miss = table[idx]
     if step is not None:
         sx, sy, sz = torch.matmul(R, step.flatten(-2)).unflatten(-1, step.shape[-2:]).unbind(-3)
         # the step's image motion: f · (s_xy − x_n · s_z) / z
@@ -520,8 +538,16 @@ class _State:
         self.R, self.t = pose_from_params(self.params)
         self.points = [self._points(i, self.R[i], self.t[i]) for i in range(v)]
         self.steps = [self._steps(i, self.R[i]) for i in range(v)]
-        # miss[i][j]: (N_i, D) capped miss of view i's ray points against view j's mask.
-        self.miss = [[_lookup(views, j, self.points[i], self.R[j], self.t[j], self.steps[i]) for j in range(v)] for i in range(v)]
+        self.all_views = torch.arange(v)
+        # miss[i][j]: (N_i, D) capped miss of view i's ray points against view j's mask (one (V, N_i, D) tensor per i).
+        self.miss = [self._against(self.all_views, self.points[i], self.steps[i]) for i in range(v)]
+
+    def _against(self, js: Tensor, points: Tensor, steps: Tensor) -> Tensor:
+        """Misses ``(len(js), …, N, D)`` of ``points (…, 3, N, D)`` against the views ``js`` at their current cameras."""
+        extra = points.dim() - 3  # batch dimensions of the points
+        R = self.R[js].view(len(js), *([1] * extra), 3, 3)
+        t = self.t[js].view(len(js), *([1] * extra), 3)
+        return _lookup(self.views, js, points, R, t, steps)
 
     def _points(self, i: int, R: Tensor, t: Tensor) -> Tensor:
         """``(…, 3, N_i, D)``: view ``i``'s ray points (:func:`_ray_points_t`)."""
@@ -533,11 +559,10 @@ class _State:
         return _ray_steps_t(self.views.dirs[i, : int(self.views.count[i])], R, self.radius, self.n_depth)
 
     def _others_max(self, i: int, others: Sequence[int]) -> Tensor:
-        out = torch.zeros_like(self.miss[i][i])
-        for j in others:
-            if j != i:
-                out = torch.maximum(out, self.miss[i][j])
-        return out
+        js = [j for j in others if j != i]
+        if not js:
+            return torch.zeros_like(self.miss[i][i])
+        return self.miss[i][js].amax(0).clamp_min_(0.0)
 
     def _features(self, R: Tensor, subset: Sequence[int]) -> Tensor:
         inside = set(subset)
@@ -563,19 +588,28 @@ class _State:
         n = int(views.count[k])
         pts = self._points(k, R, t)  # (B, 3, N, D)
         steps = self._steps(k, R)
-        worst = torch.zeros(b, n, self.n_depth)
-        for j in others:
-            worst = torch.maximum(worst, _lookup(views, j, pts, self.R[j], self.t[j], steps))
+        if others:
+            worst = self._against(torch.tensor(others), pts, steps).amax(0).clamp_min_(0.0)
+        else:
+            worst = torch.zeros(b, n, self.n_depth)
         total = 1.0 - worst.amin(-1).mean(-1)
+        # The other views' points against view k's candidates, all in one look-up: only the
+        # points not already missing by the cap elsewhere (those cannot become a ray's best).
+        bases, flats, pts_k, steps_k = [], [], [], []
         for i in others:
             base = self._others_max(i, [j for j in others if j != i])
-            flat = (base < 1.0).flatten().nonzero()[:, 0]  # points already missing by the cap cannot become the ray's best
-            full = torch.ones(b, base.numel())
-            if len(flat):
-                p = self.points[i].flatten(-2)[:, flat, None]  # (3, P, 1)
-                st = self.steps[i].expand(3, *base.shape).flatten(-2)[:, flat, None]
-                full[:, flat] = torch.maximum(base.flatten()[flat], _lookup(views, k, p, R, t, st)[..., 0])
-            total = total + 1.0 - full.view(b, *base.shape).amin(-1).mean(-1)
+            flat = (base < 1.0).flatten().nonzero()[:, 0]
+            bases.append(base)
+            flats.append(flat)
+            pts_k.append(self.points[i].flatten(-2)[:, flat])
+            steps_k.append(self.steps[i].expand(3, *base.shape).flatten(-2)[:, flat])
+        if others:
+            looked = _lookup(views, k, torch.cat(pts_k, 1)[..., None], R, t, torch.cat(steps_k, 1)[..., None])[..., 0]  # (B, ΣP)
+            for base, flat, part in zip(bases, flats, looked.split([len(f) for f in flats], -1)):
+                full = torch.ones(b, base.numel())
+                if len(flat):
+                    full[:, flat] = torch.maximum(base.flatten()[flat], part)
+                total = total + 1.0 - full.view(b, *base.shape).amin(-1).mean(-1)
         total = total / (len(others) + 1)
         if self.pairs and self.fw > 0:
             Rall = self.R.expand(b, -1, -1, -1).clone()
@@ -591,11 +625,15 @@ class _State:
         self.points[k] = self._points(k, R, t)
         self.steps[k] = self._steps(k, R)
         v = self.params.shape[0]
-        for j in range(v):
-            self.miss[k][j] = _lookup(self.views, j, self.points[k], self.R[j], self.t[j], self.steps[k])
-        for i in range(v):
-            if i != k:
-                self.miss[i][k] = _lookup(self.views, k, self.points[i], R, t, self.steps[i])
+        self.miss[k] = self._against(self.all_views, self.points[k], self.steps[k])
+        others = [i for i in range(v) if i != k]
+        if others:  # the other views' points against view k, one look-up
+            d = self.n_depth
+            looked = _lookup(
+                self.views, k, torch.cat([self.points[i] for i in others], 1), R, t, torch.cat([self.steps[i].expand(3, -1, d) for i in others], 1)
+            )
+            for i, part in zip(others, looked.split([self.points[i].shape[1] for i in others], 0)):
+                self.miss[i][k] = part
 
 
 def _candidates(base: Tensor, azimuths: Tensor, elevations: Tensor) -> Tensor:
@@ -900,6 +938,27 @@ def estimate_coherence_poses(
         return _estimate(masks, K, options or CoherencePoseOptions(), names, list(pairs or []))
 
 
+def _run_all(fn: Callable[[Any], Any], jobs: list[Any], workers: int) -> list[Any]:
+    """``[fn(job) for job in jobs]``, on up to ``workers`` threads (0: torch's thread count).
+
+    The searches are many small tensor operations, too small for torch's own threads to pay
+    (two threads: the same wall time, twice the CPU); side by side on threads (torch releases
+    the GIL inside its operations) they use both cores of a 2-core machine.
+    """
+    n = min(len(jobs), workers or torch.get_num_threads())
+    if n <= 1:
+        return [fn(job) for job in jobs]
+    from concurrent.futures import ThreadPoolExecutor
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one core per search
+    try:
+        with ThreadPoolExecutor(max_workers=n) as pool:
+            return list(pool.map(fn, jobs))
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _distinct(p: Tensor, picked: Sequence[Tensor], min_deg: float = 10.0) -> bool:
     R = pose_from_params(p)[0]
     return all(float(relative_rotation_deg(R, pose_from_params(q)[0]).max()) > min_deg for q in picked)
@@ -943,19 +1002,23 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
     def new_state(p: Tensor) -> _State:
         return _State(views, p, radius, options.depth_samples, pairs, options)
 
-    # 1. coarse hypotheses
-    found: list[tuple[float, Tensor, str]] = []
+    # 1. coarse hypotheses: (start, insertion order, name), searched side by side
+    starts: list[tuple[Tensor, list[int], str]] = []
     if options.turntable and v >= 3:
         for sign in (1.0, -1.0):
             p = start.clone()
             p[:, 0] = sign * torch.arange(v, dtype=torch.float32) * (2 * math.pi / v)
-            state = new_state(p)
-            found.append((_search(state, [], options), state.params.clone(), f"turntable{'+' if sign > 0 else '-'}"))
+            starts.append((p, [], f"turntable{'+' if sign > 0 else '-'}"))
     gen = torch.Generator().manual_seed(options.seed)
     for r in range(max(1, options.restarts)):
         order = _pair_order(v, pairs) if r == 0 else (torch.randperm(v - 1, generator=gen) + 1).tolist()
-        state = new_state(start)
-        found.append((_search(state, order, options), state.params.clone(), f"insertion {r}"))
+        starts.append((start, order, f"insertion {r}"))
+
+    def coarse(job: tuple[Tensor, list[int], str]) -> tuple[float, Tensor, str]:
+        state = new_state(job[0])
+        return _search(state, job[1], options), state.params.clone(), job[2]
+
+    found = _run_all(coarse, starts, options.workers)
     found.sort(key=lambda x: -x[0])
 
     # 2. refinement of the best distinct hypotheses and of their mirror images
@@ -981,12 +1044,14 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
         for p in refined:
             _regauge(p)
     elif options.refine == "local":
-        refined = []
-        for p in params:
+
+        def local(p: Tensor) -> Tensor:
             st = _State(refine_views, p, radius, options.local_depth_samples, pairs, options)
             _local_search(st, options, free)
             _regauge(st.params)
-            refined.append(st.params.clone())
+            return st.params.clone()
+
+        refined = _run_all(local, list(params), options.workers)
     else:
         refined = list(params)
 

@@ -76,6 +76,16 @@ def test_recovers_known_cameras_of_an_asymmetric_object(l_shape):
     json.dumps(res.report)
 
 
+def test_searches_side_by_side_give_the_same_cameras(l_shape):
+    """workers=2 runs the coarse searches and the refinements on two threads: the same hypotheses, bit for bit."""
+    masks, cams = l_shape
+    one = estimate_coherence_poses(masks, cams.K, r2n2_coherence_options(workers=1, restarts=1))
+    two = estimate_coherence_poses(masks, cams.K, r2n2_coherence_options(workers=2, restarts=1))
+    assert len(one.hypotheses) == len(two.hypotheses) >= 2
+    for a, b in zip(one.hypotheses, two.hypotheses):
+        assert torch.equal(a.params, b.params) and a.origin == b.origin
+
+
 def test_coherence_prefers_the_true_cameras(l_shape):
     """The measure itself: one view turned by 25° about the object loses coherence, in any frame and scale."""
     masks, cams = l_shape
