@@ -84,6 +84,21 @@ def test_gemm_conv_transpose_equals_the_convolution(size):
     assert torch.equal(gemm.weight, conv.weight.detach())
 
 
+def test_gemm_conv_transpose_in_int8_is_close():
+    """to_int8: the product with per-column int8 weights stays within quantization noise of float32."""
+    torch.manual_seed(1)
+    conv = nn.ConvTranspose3d(64, 32, kernel_size=4, stride=2, padding=1, bias=True).eval()
+    gemm = GemmConvTranspose3d(conv)
+    x = torch.randn(3, 64, 2, 2, 2).relu()
+    with torch.inference_mode():
+        ref = gemm(x)
+        gemm.to_int8()
+        out = gemm(x)
+    assert out.shape == ref.shape and not torch.equal(out, ref)
+    rel = float((out - ref).abs().mean() / ref.abs().mean())
+    assert rel < 0.02, rel
+
+
 @pytest.mark.parametrize("channels_last", [False, True])
 @pytest.mark.parametrize("block", [1, 8])  # 1: the share rides along (AVX-512); 8: outputs padded to 16 (AVX2)
 @pytest.mark.parametrize("views", [1, 3])

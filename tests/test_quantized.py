@@ -70,7 +70,7 @@ def test_bundled_checkpoint_carries_its_scales_and_the_fast_path_uses_them(bundl
     assert isinstance(bundled.encoder, Encoder) and len(bundled.encoder.int8_scales) == 18
     monkeypatch.setenv("P2V_PRECISION", "int8")
     fast = inference_model(bundled, "cpu")
-    assert isinstance(fast.encoder, Q.Int8Encoder) and fast.p2v_inference["int8_encoder"]
+    assert isinstance(fast.encoder, Q.Int8Encoder) and fast.p2v_inference["int8_encoder"] and fast.p2v_inference["int8_decoder_gemm"]
     monkeypatch.setenv("P2V_PRECISION", "fp32")
     exact = inference_model(bundled, "cpu")
     assert isinstance(exact.encoder, Encoder)
