@@ -84,6 +84,26 @@ def test_gemm_conv_transpose_equals_the_convolution(size):
     assert torch.equal(gemm.weight, conv.weight.detach())
 
 
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_shuffle_conv_transpose_equals_the_convolution(channels_last):
+    """The 3-D U-Net's 2³ stride-2 upsampling as a 1³ convolution and a shuffle: same values, channels-last out."""
+    from p2v.models.inference import ShuffleConvTranspose3d, use_mkldnn_conv3d
+
+    torch.manual_seed(3)
+    conv = nn.ConvTranspose3d(12, 5, kernel_size=2, stride=2, bias=True).eval()
+    x = torch.randn(2, 12, 4, 6, 5)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+    holder = nn.Sequential(conv, nn.ConvTranspose3d(5, 3, kernel_size=4, stride=2, padding=1))
+    with torch.inference_mode():
+        ref = conv(x)
+        assert use_mkldnn_conv3d(holder) == 1
+        out = holder[0](x)
+    assert isinstance(holder[0], ShuffleConvTranspose3d) and type(holder[1]) is nn.ConvTranspose3d  # overlapping kernels stay
+    assert out.shape == ref.shape and out.is_contiguous(memory_format=torch.channels_last_3d)
+    assert torch.allclose(out, ref, atol=1e-5), float((out - ref).abs().max())
+
+
 def test_gemm_conv_transpose_in_int8_is_close():
     """to_int8: the product with per-column int8 weights stays within quantization noise of float32."""
     torch.manual_seed(1)

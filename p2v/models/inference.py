@@ -53,6 +53,7 @@ import contextlib
 import copy
 import functools
 import itertools
+import math
 
 import torch
 import torch.nn.functional as F
@@ -441,13 +442,62 @@ def _mkldnn_bf16() -> bool:
     return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
+class ShuffleConvTranspose3d(nn.Module):
+    """A transposed 3-D convolution whose kernel equals its stride (no overlap: the 3-D U-Net's
+    2³ stride-2 upsampling) as a 1³ convolution to ``C_out·k³`` channels through oneDNN and a
+    shuffle of those channels into the ``k³`` sub-voxels.
+
+    PyTorch runs such a layer on one object through its native ``slow_conv_transpose3d`` and
+    returns it in NCDHW, so the concatenation with the channels-last skip connection after it
+    is converted as well (32 channels at 32³: a 4 MB copy per call). Here the output is
+    channels-last: the 1³ convolution's output channels are ordered ``(kd, kh, kw, C_out)``, so
+    the shuffle is one permuting copy into channels-last memory. Same result up to rounding.
+    """
+
+    def __init__(self, conv: nn.ConvTranspose3d):
+        super().__init__()
+        self.kernel_size = tuple(conv.kernel_size)
+        self.out_channels = conv.out_channels
+        w = conv.weight.detach()  # (C_in, C_out, kd, kh, kw)
+        mat = w.permute(2, 3, 4, 1, 0).reshape(-1, w.shape[0])  # (kd·kh·kw·C_out, C_in)
+        self.conv = MkldnnConv3d(w.shape[0], mat.shape[0], 1, bias=conv.bias is not None)
+        self.conv.weight = nn.Parameter(mat[:, :, None, None, None].contiguous(), requires_grad=False)
+        if conv.bias is not None:
+            self.conv.bias = nn.Parameter(conv.bias.detach().repeat(math.prod(self.kernel_size)), requires_grad=False)
+        self.conv.to(w.device)
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = self.conv(x.contiguous(memory_format=torch.channels_last_3d))
+        n, _, d, h, w = y.shape
+        (kd, kh, kw), c = self.kernel_size, self.out_channels
+        cl = y.permute(0, 2, 3, 4, 1).reshape(n, d, h, w, kd, kh, kw, c)  # a view of channels-last memory
+        out = cl.permute(0, 1, 4, 2, 5, 3, 6, 7).reshape(n, d * kd, h * kh, w * kw, c)  # the one copy
+        return out.permute(0, 4, 1, 2, 3)  # (N, C, D, H, W) logical, channels-last memory
+
+
+def _shuffle_form(conv: nn.ConvTranspose3d) -> bool:
+    return (
+        tuple(conv.kernel_size) == tuple(conv.stride)
+        and tuple(conv.kernel_size) != (1, 1, 1)
+        and tuple(conv.padding) == (0, 0, 0)
+        and not any(conv.output_padding)
+        and conv.groups == 1
+        and tuple(conv.dilation) == (1, 1, 1)
+        and conv.padding_mode == "zeros"
+    )
+
+
 def use_mkldnn_conv3d(model: nn.Module) -> int:
-    """Make every plain Conv3d an :class:`MkldnnConv3d` (in place, same parameters); and every 1³
-    stride-1 transposed 3-D convolution (the decoder's head) the equivalent 1³ convolution. Returns how many."""
+    """Make every plain Conv3d an :class:`MkldnnConv3d` (in place, same parameters); every 1³
+    stride-1 transposed 3-D convolution (the decoder's head) the equivalent 1³ convolution; and
+    every transposed one whose kernel equals its stride a :class:`ShuffleConvTranspose3d`. Returns how many."""
     n = 0
     for module in list(model.modules()):
         for name, child in list(module.named_children()):
-            if type(child) is nn.ConvTranspose3d and _pointwise(child):
+            if type(child) is nn.ConvTranspose3d and _shuffle_form(child):
+                setattr(module, name, ShuffleConvTranspose3d(child))
+                n += 1
+            elif type(child) is nn.ConvTranspose3d and _pointwise(child):
                 conv = MkldnnConv3d(child.in_channels, child.out_channels, 1, groups=1, bias=child.bias is not None)
                 conv.weight = nn.Parameter(child.weight.detach().transpose(0, 1).contiguous(), requires_grad=False)
                 if child.bias is not None:
@@ -657,6 +707,7 @@ __all__ = [
     "FastMultiScaleContextFusion",
     "GemmConvTranspose3d",
     "MkldnnConv3d",
+    "ShuffleConvTranspose3d",
     "bf16_supported",
     "cast_weights",
     "compile_for_inference",
