@@ -121,6 +121,26 @@ def _footprint_radius(masks: Tensor, K: Tensor, R: Tensor, t: Tensor, image_size
     return _radius(_footprint_pixels(masks, K, R, t, image_size, center, voxel_size), fraction)
 
 
+def _max_filter_1d(x: Tensor, r: int, dim: int) -> Tensor:
+    """The maximum over the window ``[i − r, i + r]`` along ``dim`` (outside: 0, as for masks ≥ 0).
+
+    A sparse table: maxima over windows of 1, 2, 4, … samples by doubling, and the window of
+    ``2r + 1`` as the maximum of two overlapping ones of the largest power of two in it. ⌈log₂⌉
+    elementwise maxima instead of ``max_pool2d``, whose CPU kernel takes 0.5 ms for one 224²
+    mask (with indices); the same values.
+    """
+    w = 2 * r + 1
+    n = x.shape[dim]
+    pad = [0, 0] * (x.dim() - 1 - dim % x.dim()) + [r, r]
+    m = F.pad(x, pad)  # (…, n + 2r, …) along dim
+    span = 1
+    while 2 * span <= w:
+        m = torch.maximum(m.narrow(dim, 0, m.shape[dim] - span), m.narrow(dim, span, m.shape[dim] - span))
+        span *= 2
+    # m[i] = max over padded [i, i + span); the window of w at i (padded) = m[i] ∨ m[i + w − span]
+    return torch.maximum(m.narrow(dim, 0, n), m.narrow(dim, w - span, n))
+
+
 def _grow(masks: Tensor, radius: Tensor) -> Tensor:
     """Each view's ``(1, h, w)`` mask under a ``(2r + 1)²`` max filter, ``r = radius[view]``: as two 1-D
     max filters (a square's maximum is the maximum over rows of the maxima over columns)."""
@@ -130,8 +150,7 @@ def _grow(masks: Tensor, radius: Tensor) -> Tensor:
             if out is masks:
                 out = masks.clone()
             pick = (radius == r).nonzero()[:, 0]
-            rows = F.max_pool2d(masks[pick], (2 * r + 1, 1), stride=1, padding=(r, 0))
-            out[pick] = F.max_pool2d(rows, (1, 2 * r + 1), stride=1, padding=(0, r))
+            out[pick] = _max_filter_1d(_max_filter_1d(masks[pick], r, -2), r, -1)
     return out
 
 

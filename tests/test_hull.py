@@ -201,3 +201,15 @@ def test_bad_shapes_are_named(call, message):
     cams = axis_cameras(["+x", "+z"], distance=2.0)
     with pytest.raises(ValueError, match=message):
         call(cams)
+
+
+@pytest.mark.parametrize("r", [1, 2, 3, 5, 8, 13])
+def test_the_sparse_table_max_filter_equals_max_pooling(r):
+    import torch.nn.functional as F
+
+    from calib.hull import _max_filter_1d
+
+    torch.manual_seed(r)
+    x = (torch.rand(3, 1, 40, 57) > 0.95).float() * torch.rand(3, 1, 40, 57)
+    for dim, kernel, pad in ((-2, (2 * r + 1, 1), (r, 0)), (-1, (1, 2 * r + 1), (0, r))):
+        assert torch.equal(_max_filter_1d(x, r, dim), F.max_pool2d(x, kernel, stride=1, padding=pad))
