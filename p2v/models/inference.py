@@ -144,10 +144,13 @@ class GemmConvTranspose3d(nn.Module):
         weights for 8 rows per view: 12.8 MB in float32, 3.2 MB in int8; 1.7 → 0.3 ms at one
         view, 4.3 → 1.5 ms at 8 (2 AVX2 cores), 0.6 % mean error of the product. Only a CPU
         float32 product uses it."""
+        from p2v.models.quantized import _quiet
+
         wt = self.weight_matrix.t().contiguous()
         scales = (wt.abs().amax(1).clamp_min(1e-12) / 127).double()
-        q = torch.quantize_per_channel(wt, scales, torch.zeros(wt.shape[0], dtype=torch.long), 0, torch.qint8)
-        self._int8 = torch.ops.quantized.linear_prepack(q, None)
+        with _quiet():
+            q = torch.quantize_per_channel(wt, scales, torch.zeros(wt.shape[0], dtype=torch.long), 0, torch.qint8)
+            self._int8 = torch.ops.quantized.linear_prepack(q, None)
 
     @property
     def weight(self) -> Tensor:
