@@ -26,7 +26,9 @@ Nothing here changes what a trained network computes beyond rounding; it changes
   channels-last context (:class:`ChannelsLastContextDecoder`).
 * :class:`MkldnnConv3d` sends every 3-D convolution to oneDNN: PyTorch's own choice runs
   one-sample, few-channel ones (the calibrated route's 3-D U-Net and per-view block at one
-  object) through a native kernel 7–14× slower.
+  object) through a native kernel 7–14× slower. :class:`ShuffleConvTranspose3d` does the same
+  for transposed ones whose kernel equals the stride (the 3-D U-Net's upsampling): a 1³
+  convolution and a shuffle into channels-last memory.
 * :func:`pool_before_relu` swaps every ReLU that is directly followed by a max pooling (the
   ResNet stem, the encoder's pooled blocks): ``maxpool(relu(x)) == relu(maxpool(x))``
   exactly, and the ReLU then touches a quarter of the values.
@@ -34,7 +36,8 @@ Nothing here changes what a trained network computes beyond rounding; it changes
   ResNet stem) in int8 where that pays (:mod:`p2v.models.quantized`; ``p2v.cpu``'s
   ``int8_encoder_inference``) and the checkpoint carries the int8 activation ranges
   (``scripts/calibrate_int8.py``; the bundled ones do), or
-  wherever ``int8`` is forced;
+  wherever ``int8`` is forced; with the encoder, the decoder's big matrix product
+  (:meth:`GemmConvTranspose3d.to_int8`);
 * :func:`prepare_for_inference` does all of it plus channels-last, in place;
   :func:`inference_model` makes such a copy with this CPU's choices (:mod:`p2v.cpu`: which
   convolution families go channels-last, the fusion's form, bf16 only where it pays; the
