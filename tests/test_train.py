@@ -256,3 +256,11 @@ def test_weight_average_is_validated_saved_and_resumed(tiny_root, tmp_path):
     for epoch, (weights, info) in bests.items():
         assert info == {"kind": "ema", "decay": 0.5, "steps": epoch + 1}
         assert all(torch.allclose(weights[k].float(), avg[epoch][k].float(), atol=1e-6) for k in floats)
+
+
+def test_a_decay_outside_zero_to_one_is_a_one_line_error(tmp_path, capsys):
+    from p2v.cli import main
+
+    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--ema", "1.5"]) != 0
+    err = capsys.readouterr().err.strip()
+    assert "--ema" in err and len(err.splitlines()) == 1 and not (tmp_path / "run").exists()

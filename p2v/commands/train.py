@@ -108,6 +108,8 @@ def config_from_args(args: argparse.Namespace):
         ).to_dict()
     if args.max_views < 1 or args.batch_size < 1:
         raise P2VError("--max-views and --batch-size must be at least 1")
+    if not 0.0 <= args.ema < 1.0:
+        raise P2VError(f"--ema is the weight average's decay per step, in [0, 1) (e.g. 0.99; 0: off), got {args.ema}")
     return TrainConfig(
         data=args.data,
         out=args.out,
