@@ -52,6 +52,7 @@ from calib.cameras import Cameras
 from calib.coherence_poses import (
     CoherencePoseError,
     CoherencePoseOptions,
+    alternate,
     estimate_coherence_poses,
     match_views,
     pose_check,
@@ -124,6 +125,10 @@ def main() -> int:
     ap.add_argument("--features", action="store_true", help="add SIFT two-view rotations (match_views) as the extra term")
     ap.add_argument("--shape", action="store_true", help="also measure the shape prior's poses on the same views (bundled Pix2Vox++/F)")
     ap.add_argument("--iou", action="store_true", help="IoU@0.3: uncalibrated, calibrated with true cameras, calibrated with the coherence poses (bundled weights)")
+    ap.add_argument(
+        "--alternate", type=int, default=0, metavar="ROUNDS",
+        help="with --iou: also alternate the poses with the calibrated reconstruction (calib.coherence_poses.alternate) and report those poses' errors and IoU",
+    )
     ap.add_argument("--model", help="uncalibrated checkpoint (default: bundled)")
     ap.add_argument("--lsm-model", help="calibrated checkpoint (default: bundled)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
@@ -197,6 +202,8 @@ def run_set(name: str, root: str, views: tuple[int, ...], options: CoherencePose
             if args.subset != "all":
                 raise
     errors: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    alt_errors: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    alt_kept: dict[int, list[bool]] = defaultdict(list)
     shape_errors: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     seconds: dict[int, list[float]] = defaultdict(list)
     cpu: dict[int, list[float]] = defaultdict(list)
@@ -272,6 +279,16 @@ def run_set(name: str, root: str, views: tuple[int, ...], options: CoherencePose
                         to_est = gauge_ref_to_est(*first_view_gauge(est.cameras, gt[:n], est.look_at))
                         prob = _calibrated(models["cal"], sample, masks[:n], est.cameras, own)
                         ious[("calibrated-coherence", n)].append(_iou(resample_to_frame(prob, own, grid, to_est), gt_vox))
+                        if args.alternate > 0:  # poses → reconstruct → poses fitted to it too → …
+                            alt = alternate(masks[:n], est, lambda cams: (_calibrated(models["cal"], sample, masks[:n], cams, own), own), args.alternate, options=options)
+                            ae = pose_errors(alt.cameras, gt[:n], est.look_at)
+                            for k, v in ae.items():
+                                alt_errors[n][k].extend(v)
+                            alt_kept[n].append(bool(alt.report["alternation"]["kept"]))
+                            to_alt = gauge_ref_to_est(*first_view_gauge(alt.cameras, gt[:n], est.look_at))
+                            prob = _calibrated(models["cal"], sample, masks[:n], alt.cameras, own)
+                            ious[("calibrated-alternated", n)].append(_iou(resample_to_frame(prob, own, grid, to_alt), gt_vox))
+                            row["views"][str(n)]["alternated_rotation_deg"] = ae["rotation_deg"]
                 per_object.append(row)
                 bar.update(1)
     bar.close()
@@ -290,7 +307,9 @@ def run_set(name: str, root: str, views: tuple[int, ...], options: CoherencePose
             entry["shape_prior"] = summarise(shape_errors[n])
             entry["auto_by_margin"] = _auto_sweep(per_object, n)
         if args.iou:
-            entry["iou"] = {r: float(np.mean(ious[(r, n)])) for r in ("uncalibrated", "calibrated-gt", "calibrated-coherence") if ious[(r, n)]}
+            entry["iou"] = {r: float(np.mean(ious[(r, n)])) for r in ("uncalibrated", "calibrated-gt", "calibrated-coherence", "calibrated-alternated") if ious[(r, n)]}
+        if alt_errors[n]:
+            entry["alternated"] = {**summarise(alt_errors[n]), "kept": float(np.mean(alt_kept[n]))}
         out["per_view_count"][str(n)] = entry
     if models is not None:
         out["uncalibrated_model"], out["calibrated_model"] = models["uncalibrated_model"], models["calibrated_model"]
