@@ -54,6 +54,13 @@ def _parse_root(spec: str, default_split: str) -> tuple[str, str]:
     return root, split
 
 
+def select_sets(specs: list[str], caps: list[int]) -> list[tuple[str, str, int]]:
+    """``(root, split, cap)`` of each ``--select`` entry (default split ``val``): one cap for all, or one per entry."""
+    if len(caps) not in (1, len(specs)):
+        raise SystemExit(f"--select-max-objects-per-category: give one number or one per --select set ({len(specs)})")
+    return [(*_parse_root(spec, "val"), cap) for spec, cap in zip(specs, caps * len(specs) if len(caps) == 1 else caps)]
+
+
 def measure(
     model, prior, root: str, split: str, views: list[int], max_per_category: int | None, progress: bool = True, final: Any = None, only_final: bool = False
 ) -> list[dict[str, Any]]:
@@ -389,10 +396,7 @@ def main(argv: list[str] | None = None) -> int:
     model = inference_model(net, "cpu", bf16=False)
     prior = UncalibratedPrior(None, "cpu")
     t0 = time.perf_counter()
-    caps = args.select_max_objects_per_category
-    if len(caps) not in (1, len(args.select)):
-        raise SystemExit(f"--select-max-objects-per-category: give one number or one per --select set ({len(args.select)})")
-    select = [(*_parse_root(spec, "val"), cap) for spec, cap in zip(args.select, caps * len(args.select) if len(caps) == 1 else caps)]
+    select = select_sets(args.select, args.select_max_objects_per_category)
     parts = [measure(model, prior, root, split, args.views, cap) for root, split, cap in select]
     sel = [r for part in parts for r in part]
     results: dict[str, Any] = {"checkpoint": args.checkpoint or "bundled", "machine": describe(), "views": args.views, "prior_views": model.config.prior_views, **choose(sel, args.views)}

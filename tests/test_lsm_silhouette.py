@@ -566,3 +566,11 @@ def test_bench_prior_gate_chooses_logits_where_they_average_better():
     assert cfg.prior_blend == (0.5, 0.0) and cfg.prior_blend_logit == (0.0, 0.5)
     old = [{"views": {v: {k: x for k, x in r["views"][v].items() if k != "blend_logit"} for v in (1, 2)}} for r in records]
     assert bpg.choose(old, [1, 2])["blend"]["space"] == {"1": "probability", "2": "probability"}  # older records: probabilities only
+
+
+def test_bench_prior_gate_pools_several_select_sets_with_a_cap_each():
+    bpg = _bench_prior_gate()
+    assert bpg.select_sets(["data/mix:val", "data/val_clusters"], [3, 16]) == [("data/mix", "val", 3), ("data/val_clusters", "val", 16)]
+    assert bpg.select_sets(["a:train", "b"], [6]) == [("a", "train", 6), ("b", "val", 6)]
+    with pytest.raises(SystemExit, match="one per --select set"):
+        bpg.select_sets(["a", "b", "c"], [1, 2])
