@@ -35,8 +35,14 @@ POSE_METHODS = ("shape", "coherence", "auto")  # what --poses / poses= answer th
 # --poses auto: COLMAP's cameras are used where they explain the silhouettes of the views it
 # registered at least this well (pose_check's coherence; exact cameras score 0.98-1.0) ...
 COLMAP_MIN_COHERENCE = 0.95
-# ... else the shape prior unless coherence's check (silhouette coherence + feature agreement)
-# beats the shape prior's by more than this.
+# ... else the first of the shape prior and coherence whose check (silhouette coherence +
+# feature agreement) reaches the same bar, kept outright (its cameras explain the silhouettes);
+# where neither does, the shape prior unless coherence's check beats it by more than AUTO_MARGIN.
+# Chosen on validation data (mix2:val, 1 object per class, and val-clusters, 10 objects; 2/4/8
+# views, the calibrated route's IoU@0.3 on each candidate's poses): mean 0.505 against 0.486 for
+# the margin alone (coherence's poses score higher on their own measure, and won for 14 of 26
+# category objects at 8 views although the shape prior's gave the better reconstruction).
+AUTO_KEEP_SCORE = COLMAP_MIN_COHERENCE
 AUTO_MARGIN = 0.01
 
 
@@ -309,14 +315,23 @@ def calibrated_reconstructor(model: Any, images: torch.Tensor, masks: torch.Tens
     return run
 
 
-def choose_by_check(candidates: Sequence[tuple[str, Cameras, Sequence[int]]], masks: torch.Tensor, pairs: Sequence[Any] = (), options: Any = None, margin: float = AUTO_MARGIN) -> tuple[int, list[str], dict]:
+def choose_by_check(
+    candidates: Sequence[tuple[str, Cameras, Sequence[int]]],
+    masks: torch.Tensor,
+    pairs: Sequence[Any] = (),
+    options: Any = None,
+    margin: float = AUTO_MARGIN,
+    keep_at: float | None = AUTO_KEEP_SCORE,
+) -> tuple[int, list[str], dict]:
     """The ``--poses auto`` decision: the candidates' cameras scored against the images.
 
     Every candidate ``(name, cameras of its views, indices of those views)`` gets
     :func:`calib.coherence_poses.pose_check` on its views' masks (silhouette coherence plus the
     agreement with the feature pairs among those views). The candidates are listed in order of
     preference (COLMAP, the shape prior, coherence: the first two are the more accurate where
-    they work); the first whose score is within ``margin`` of the best is chosen.
+    they work); the first whose score reaches ``keep_at`` is chosen (its cameras explain the
+    silhouettes: a source's own measure cannot outbid it there), else the first whose score is
+    within ``margin`` of the best.
 
     Returns:
         ``(index of the chosen candidate, reasons, report {name: check})``.
@@ -336,9 +351,15 @@ def choose_by_check(candidates: Sequence[tuple[str, Cameras, Sequence[int]]], ma
         report[name] = check
         scores.append(check["score"])
     best = max(scores)
-    pick = next(i for i, sc in enumerate(scores) if sc >= best - margin)
     listed = ", ".join(f"{n} {sc:.3f}" for (n, _, _), sc in zip(candidates, scores))
-    reasons = [f"chose {candidates[pick][0]} by the image check (silhouette coherence + feature agreement: {listed}; preferred order within {margin:g} of the best)"]
+    explains = [i for i, sc in enumerate(scores) if keep_at is not None and sc >= keep_at]
+    if explains:
+        pick = explains[0]
+        rule = f"the first in the preferred order that reaches {keep_at:g}"
+    else:
+        pick = next(i for i, sc in enumerate(scores) if sc >= best - margin)
+        rule = (f"none reaches {keep_at:g}; " if keep_at is not None else "") + f"preferred order within {margin:g} of the best"
+    reasons = [f"chose {candidates[pick][0]} by the image check (silhouette coherence + feature agreement: {listed}; {rule})"]
     return pick, reasons, report
 
 

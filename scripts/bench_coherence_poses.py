@@ -269,6 +269,14 @@ def run_set(name: str, root: str, views: tuple[int, ...], options: CoherencePose
                                 check_shape=pose_check(masks[:n], sp.cameras, pairs, options)["score"],
                                 check_coherence=pose_check(masks[:n], est.cameras, pairs, options)["score"],
                             )
+                            if args.iou and models is not None:  # per object, for choosing --poses auto's rule
+                                gt_vox = sample["voxels"][0]
+                                own = GridPlacement(32)
+                                to_est = gauge_ref_to_est(*first_view_gauge(est.cameras, gt[:n], est.look_at))
+                                row["views"][str(n)].update(
+                                    iou_shape=_iou(_calibrated(models["cal"], sample, masks[:n], sp.cameras, grid), gt_vox),
+                                    iou_coherence=_iou(resample_to_frame(_calibrated(models["cal"], sample, masks[:n], est.cameras, own), own, grid, to_est), gt_vox),
+                                )
                         except ShapePoseError:
                             pass
                     if args.iou and models is not None:

@@ -176,16 +176,23 @@ def test_poses_command_coherence_with_one_view_is_one_line_and_nonzero(tmp_path,
 
 
 def test_the_image_check_prefers_the_shape_prior_unless_coherence_explains_the_images_better(l_shape):
-    from p2v.pose_prior import AUTO_MARGIN, choose_by_check
+    from p2v.pose_prior import AUTO_KEEP_SCORE, AUTO_MARGIN, choose_by_check
 
     masks, cams = l_shape
-    off = cameras([10.0, 55.0, 155.0, 190.0, 250.0, 320.0])  # one view 25° off
     keep = list(range(len(cams)))
+    off = cameras([10.0, 55.0, 175.0, 190.0, 250.0, 320.0])  # one view 45° off: the silhouettes are not explained
     pick, reasons, report = choose_by_check([("shape", off, keep), ("coherence", cams, keep)], masks)
-    assert pick == 1 and report["coherence"]["score"] > report["shape"]["score"] + AUTO_MARGIN
+    assert pick == 1 and report["shape"]["score"] < AUTO_KEEP_SCORE <= report["coherence"]["score"]
     assert "chose coherence" in reasons[0]
     pick, _, _ = choose_by_check([("shape", cams, keep), ("coherence", cams, keep)], masks)
     assert pick == 0  # equally good: the preferred source
+    # One view 25° off still explains the silhouettes (above the bar): the preferred source is kept
+    # although coherence scores higher by more than the margin, which alone would choose it.
+    near = cameras([10.0, 55.0, 155.0, 190.0, 250.0, 320.0])
+    pick, reasons, report = choose_by_check([("shape", near, keep), ("coherence", cams, keep)], masks)
+    assert report["coherence"]["score"] > report["shape"]["score"] + AUTO_MARGIN and report["shape"]["score"] >= AUTO_KEEP_SCORE
+    assert pick == 0 and "reaches" in reasons[0]
+    assert choose_by_check([("shape", near, keep), ("coherence", cams, keep)], masks, keep_at=None)[0] == 1
 
 
 def test_auto_poses_with_colmap_and_the_shape_prior_failing_come_from_coherence(checkpoints, monkeypatch, tmp_path):
