@@ -39,6 +39,19 @@ def _batch(b: int = 2, v: int = 3, size: int = 64, seed: int = 0) -> dict:
     }
 
 
+
+def _forward_args(b: dict) -> list:
+    """The positional inputs of ``LSMFusionNet.forward`` from a :func:`_batch`."""
+    return [b[key] for key in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+
+
+def _with_weights_of(model: LSMFusionNet, cfg: LSMConfig) -> LSMFusionNet:
+    """An eval-mode model of ``cfg`` with ``model``'s weights (configs that differ in inference choices only)."""
+    other = LSMFusionNet(cfg).eval()
+    other.load_state_dict(model.state_dict())
+    return other
+
+
 def test_preprocess_masks_follow_crop_flip_and_resize():
     rng = np.random.default_rng(0)
     views = np.zeros((2, 137, 137, 4), np.uint8)
@@ -72,7 +85,7 @@ def test_new_inputs_start_as_the_old_model():
     missing, unexpected = new.load_state_dict(state, strict=False)
     assert not unexpected and all(k.startswith("grid_skip") for k in missing)
     b = _batch()
-    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    args = _forward_args(b)
     with torch.no_grad():
         ref = old(*args).logits
         out = new(*args, masks=b["masks"], prior=torch.rand(2, 32, 32, 32)).logits
@@ -115,7 +128,7 @@ def test_prior_is_optional_and_absent_means_one_half():
     model = LSMFusionNet(LSMConfig(**SMALL, prior_input=True)).eval()
     torch.nn.init.normal_(model.grid_skip.weight)
     b = _batch()
-    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    args = _forward_args(b)
     with torch.no_grad():
         none = model(*args).logits
         half = model(*args, prior=torch.full((2, 32, 32, 32), 0.5)).logits
@@ -285,12 +298,11 @@ def test_prior_gate_drops_a_prior_that_contradicts_the_silhouettes():
     cfg = LSMConfig(**SMALL, prior_input=True, hull_input=True)
     model = LSMFusionNet(cfg).eval()
     torch.nn.init.normal_(model.grid_skip.weight)
-    gated = LSMFusionNet(LSMConfig(**{**cfg.to_dict(), "prior_gate": 0.8})).eval()
-    gated.load_state_dict(model.state_dict())
+    gated = _with_weights_of(model, LSMConfig(**{**cfg.to_dict(), "prior_gate": 0.8}))
     b = _batch(b=2)
     b["masks"] = torch.ones_like(b["masks"])
     b["masks"][..., :24, :] = 0.0  # the hull leaves out what projects into the upper part of every view
-    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    args = _forward_args(b)
     with torch.no_grad():
         prior = torch.zeros(2, 32, 32, 32)
         prior[0, 12:20, 12:20, 12:20] = 1.0  # the middle of the grid: inside every view's silhouette
@@ -321,12 +333,11 @@ def test_prior_blend_averages_the_output_with_the_prior_where_it_is_used():
     assert blend.prior_blend == (0.5, 0.25) and LSMConfig.from_dict(blend.to_dict()) == blend
     assert [blend.blend_weight(v) for v in (1, 2, 3, 8)] == [0.5, 0.25, 0.25, 0.25] and cfg.blend_weight(2) == 0.0
     model = LSMFusionNet(cfg).eval()
-    blended = LSMFusionNet(blend).eval()
-    blended.load_state_dict(model.state_dict())
+    blended = _with_weights_of(model, blend)
     b = _batch(b=2, v=2)
     b["masks"] = torch.ones_like(b["masks"])
     b["masks"][..., :24, :] = 0.0
-    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    args = _forward_args(b)
     prior = torch.zeros(2, 32, 32, 32)
     prior[0, 12:20, 12:20, 12:20] = 1.0  # inside the hull: used
     prior[1] = 1.0  # gated out
@@ -356,7 +367,7 @@ def test_hull_levels_start_as_the_model_without_them_and_get_gradients():
     new.load_state_dict(state)
     new.eval()
     b = _batch()
-    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    args = _forward_args(b)
     prior = torch.rand(2, 32, 32, 32)
     with torch.no_grad():
         torch.testing.assert_close(new(*args, masks=b["masks"], prior=prior).logits, old(*args, masks=b["masks"], prior=prior).logits, atol=1e-5, rtol=1e-5)
@@ -427,8 +438,7 @@ def test_hull_blend_averages_the_hull_in_where_the_prior_is_not():
     both = LSMConfig(**{**cfg.to_dict(), "hull_blend": [0.0, 0.4]})
     assert LSMConfig.from_dict(both.to_dict()) == both and [both.hull_blend_weight(v) for v in (1, 2, 5)] == [0.0, 0.4, 0.4]
     model = LSMFusionNet(cfg).eval()
-    blended = LSMFusionNet(both).eval()
-    blended.load_state_dict(model.state_dict())
+    blended = _with_weights_of(model, both)
     b = _batch(b=2, v=2, size=224)
     b["masks"] = torch.zeros_like(b["masks"])
     b["masks"][..., 60:170, 50:180] = 1.0
@@ -496,10 +506,10 @@ def test_hull_clip_multiplies_the_output_with_the_touching_hull_last():
     cfg = LSMConfig(**SMALL, hull_input=True, prior_input=True, prior_blend=(0.5,))
     clipped = LSMConfig(**{**cfg.to_dict(), "hull_clip": [0.0, 0.6]})
     assert LSMConfig.from_dict(clipped.to_dict()) == clipped and [clipped.hull_clip_weight(v) for v in (1, 2, 3)] == [0.0, 0.6, 0.6]
-    model, other = LSMFusionNet(cfg).eval(), LSMFusionNet(clipped).eval()
-    other.load_state_dict(model.state_dict())
+    model = LSMFusionNet(cfg).eval()
+    other = _with_weights_of(model, clipped)
     b = _batch(b=2, v=2)
-    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    args = _forward_args(b)
     prior = torch.rand(2, 32, 32, 32)
     with torch.no_grad():
         plain, out = model(*args, masks=b["masks"], prior=prior), other(*args, masks=b["masks"], prior=prior)
@@ -535,10 +545,10 @@ def test_prior_blend_logit_averages_logits_where_the_prior_is_averaged_in():
     cfg = LSMConfig(**{**base.to_dict(), "prior_blend": [0.5, 0.0], "prior_blend_logit": [0.0, 0.4]})
     assert LSMConfig.from_dict(cfg.to_dict()) == cfg and (cfg.blend_weight(2), cfg.blend_logit_weight(2), cfg.blend_logit_weight(5)) == (0.0, 0.4, 0.4)
     torch.manual_seed(0)
-    model, mixed = LSMFusionNet(base).eval(), LSMFusionNet(cfg).eval()
-    mixed.load_state_dict(model.state_dict())
+    model = LSMFusionNet(base).eval()
+    mixed = _with_weights_of(model, cfg)
     b = _batch(b=1, v=2)
-    args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    args = _forward_args(b)
     prior = torch.rand(1, 32, 32, 32)
     with torch.no_grad():
         plain, out = model(*args, prior=prior), mixed(*args, prior=prior)
