@@ -254,6 +254,11 @@ def run_set(name: str, root: str, views: tuple[int, ...], options: CoherencePose
                     for k, v in e.items():
                         errors[n][k].extend(v)
                     row["views"][str(n)] = {"rotation_deg": e["rotation_deg"], "gauge_scale": e["gauge_scale"][0], "score": est.score, "pairs": len(pairs), "feature_cpu_s": c1 - c0}
+                    with_iou = args.iou and models is not None
+                    if with_iou:  # the calibrated route on the coherence poses, in its own frame, scored in the data set's
+                        gt_vox, own = sample["voxels"][0], GridPlacement(32)
+                        to_est = gauge_ref_to_est(*first_view_gauge(est.cameras, gt[:n], est.look_at))
+                        coherence_iou = _iou(resample_to_frame(_calibrated(models["cal"], sample, masks[:n], est.cameras, own), own, grid, to_est), gt_vox)
                     if args.shape and u_pred is not None:
                         from calib.shape_poses import ShapePoseError, r2n2_options
                         from p2v.pose_prior import shape_poses
@@ -269,24 +274,14 @@ def run_set(name: str, root: str, views: tuple[int, ...], options: CoherencePose
                                 check_shape=pose_check(masks[:n], sp.cameras, pairs, options)["score"],
                                 check_coherence=pose_check(masks[:n], est.cameras, pairs, options)["score"],
                             )
-                            if args.iou and models is not None:  # per object, for choosing --poses auto's rule
-                                gt_vox = sample["voxels"][0]
-                                own = GridPlacement(32)
-                                to_est = gauge_ref_to_est(*first_view_gauge(est.cameras, gt[:n], est.look_at))
-                                row["views"][str(n)].update(
-                                    iou_shape=_iou(_calibrated(models["cal"], sample, masks[:n], sp.cameras, grid), gt_vox),
-                                    iou_coherence=_iou(resample_to_frame(_calibrated(models["cal"], sample, masks[:n], est.cameras, own), own, grid, to_est), gt_vox),
-                                )
+                            if with_iou:  # per object, for choosing --poses auto's rule
+                                row["views"][str(n)].update(iou_shape=_iou(_calibrated(models["cal"], sample, masks[:n], sp.cameras, grid), gt_vox), iou_coherence=coherence_iou)
                         except ShapePoseError:
                             pass
-                    if args.iou and models is not None:
-                        gt_vox = sample["voxels"][0]
+                    if with_iou:
                         ious[("uncalibrated", n)].append(_iou(u_pred[n][0], gt_vox))
                         ious[("calibrated-gt", n)].append(_iou(_calibrated(models["cal"], sample, masks[:n], gt[:n], grid), gt_vox))
-                        own = GridPlacement(32)
-                        to_est = gauge_ref_to_est(*first_view_gauge(est.cameras, gt[:n], est.look_at))
-                        prob = _calibrated(models["cal"], sample, masks[:n], est.cameras, own)
-                        ious[("calibrated-coherence", n)].append(_iou(resample_to_frame(prob, own, grid, to_est), gt_vox))
+                        ious[("calibrated-coherence", n)].append(coherence_iou)
                         if args.alternate > 0:  # poses → reconstruct → poses fitted to it too → …
                             alt = alternate(masks[:n], est, lambda cams: (_calibrated(models["cal"], sample, masks[:n], cams, own), own), args.alternate, options=options)
                             ae = pose_errors(alt.cameras, gt[:n], est.look_at)
