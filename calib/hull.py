@@ -269,3 +269,138 @@ def visual_hull(masks: Tensor, cameras: Cameras, centers: Tensor, threshold: flo
         footprint=footprint,
     )
     return grids.occupancy(threshold)[0]
+
+
+
+def silhouette_fill(
+    volume: Tensor,
+    hull: Tensor,
+    masks: Tensor,
+    K: Tensor,
+    R: Tensor,
+    t: Tensor,
+    image_size: Tensor,
+    centers: Tensor,
+    threshold: float = 0.3,
+    value: float = 0.5,
+    step: float = 0.5,
+) -> tuple[Tensor, Tensor]:
+    """Make a reconstruction explain every silhouette: the other half of the hull's condition.
+
+    Carving (and ``hull_clip``) takes out what no silhouette allows; this puts in what every
+    silhouette demands. The ray of a silhouette pixel (mask ≥ 0.5; one ray per mask pixel,
+    through its centre) is *explained* when it passes through an occupied voxel
+    (``volume >= threshold``). On each ray left unexplained, the voxel inside the hull
+    (``hull >= 0.5``) the reconstruction finds likeliest is raised to ``value``. The views are
+    taken in order, each seeing what the ones before it raised. Thin parts a network misses
+    but the silhouettes show (tubes, rims, legs) come back where it had any belief in them.
+
+    Rays are marched through the grid in steps of ``step`` voxels, a sample belonging to the
+    voxel it falls in. Only the rays of pixels that no occupied voxel's inscribed footprint
+    covers are marched (the square of 0.3 of a voxel's image size about its projected centre
+    lies inside the projection of the voxel: such a pixel's ray surely passes through it).
+
+    Args:
+        volume, hull: ``(B, R, R, R)`` occupancy probabilities and the visual hull (the product
+            over views of the sampled silhouettes, :func:`carve`), indexed ``[x, y, z]``.
+        masks: ``(B, V, 1, h, w)`` silhouettes in [0, 1].
+        K, R: ``(B, V, 3, 3)``; t: ``(B, V, 3)``; image_size: ``(B, V, 2)`` ``(W, H)`` of the
+            image ``K`` refers to.
+        centers: ``(B, R, R, R, 3)`` world voxel centres of axis-aligned cube grids
+            (:func:`lsm_fusion.unproject.grid_centers`).
+        threshold: the occupancy threshold the reconstruction is read at.
+        value: what a raised voxel's probability is raised to (at least; ``> threshold``).
+
+    Returns:
+        ``(volume, filled)``: the new ``(B, R, R, R)`` volume and ``(B,)`` the number of voxels
+        raised.
+    """
+    if masks.ndim != 5 or masks.shape[2] != 1:
+        raise ValueError(f"masks must be (B, V, 1, h, w), got {tuple(masks.shape)}")
+    if not value > threshold:
+        raise ValueError(f"value must be above threshold ({threshold}), got {value}")
+    b, v, _, h, w = masks.shape
+    res = volume.shape[-1]
+    n = res**3
+    dev = volume.device
+    flat_masks = masks.flatten(0, 1).float()
+    Kf, Rf, tf, sizef = (x.flatten(0, 1).float() for x in (K, R, t, image_size))
+    c = centers.float()
+    center, side = grid_center_and_voxel(c, v)
+    radius = _footprint_radius(flat_masks, Kf, Rf, tf, sizef, center, side, fraction=0.3)
+    # Every voxel centre in every view at once: one product with the (4, 3V) projection matrices.
+    scale = torch.tensor([w, h], dtype=torch.float32, device=dev) / sizef  # image -> mask pixels
+    P = Kf @ torch.cat([Rf, tf.unsqueeze(-1)], dim=-1)  # (B·V, 3, 4)
+    cam = torch.cat([c.reshape(b, n, 3), torch.ones(b, n, 1, device=dev)], dim=-1) @ P.view(b, v * 3, 4).transpose(1, 2)
+    cam = cam.view(b, n, v, 3).permute(0, 2, 1, 3).reshape(b * v, n, 3)
+    z = cam[..., 2]
+    px = torch.floor(cam[..., :2] / torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z).unsqueeze(-1) * scale[:, None, :]).long()
+    seen = (z > 0) & (px[..., 0] >= 0) & (px[..., 0] < w) & (px[..., 1] >= 0) & (px[..., 1] < h)
+    pixel = torch.where(seen, px[..., 1] * w + px[..., 0], torch.zeros_like(px[..., 0]))  # (B·V, n)
+    inside = (flat_masks[:, 0] >= 0.5).flatten(1)  # (B·V, h·w)
+    p0 = volume.reshape(b, n).float()
+    in_hull = hull.reshape(b, n) >= 0.5
+    view_sample = torch.arange(b * v, device=dev) // v
+    # The rays worth marching: silhouette pixels no occupied voxel's inscribed footprint covers.
+    # Found once against the volume as it comes: what earlier views raise only adds cover, and
+    # the march below sees it.
+    occupied = (p0[view_sample] >= threshold) & seen
+    covered = torch.zeros(b * v, h * w, device=dev).scatter_reduce_(1, pixel, occupied.float(), "amax")
+    covered = _grow(covered.view(b * v, 1, h, w), radius).view(b * v, h * w)
+    ray_view, ray_pixel = (inside & (covered == 0)).nonzero(as_tuple=True)
+    out = p0.clone()
+    filled = torch.zeros(b, dtype=torch.long, device=dev)
+    if not len(ray_view):
+        return out.view_as(volume).to(volume.dtype), filled
+    # Each sample's box of the voxels that matter (occupied or in the hull): nothing outside it
+    # changes a ray's verdict or its pick.
+    box = ((p0 >= threshold) | in_hull).view(b, res, res, res).float()
+    axes = [box.sum(dim=(2, 3)) > 0, box.sum(dim=(1, 3)) > 0, box.sum(dim=(1, 2)) > 0]  # (B, R) each
+    box_lo = torch.stack([_first(a) for a in axes], dim=-1).float()
+    box_hi = res - torch.stack([_first(a.flip(-1)) for a in axes], dim=-1).float()
+    ray_sample = view_sample[ray_view]
+    pix = torch.stack([ray_pixel % w, ray_pixel // w], dim=-1).float() + 0.5
+    uvh = torch.cat([pix / scale[ray_view], torch.ones_like(pix[:, :1])], dim=-1)
+    to_world = Rf.transpose(1, 2) @ torch.linalg.inv(Kf)  # (B·V, 3, 3): pixel -> world direction
+    d = (to_world[ray_view] * uvh[:, None, :]).sum(dim=-1)
+    d = d / d.norm(dim=-1, keepdim=True)
+    lo = c[:, 0, 0, 0] - side[::v, None] / 2  # (B, 3) the grid's corner
+    eye = ((-Rf.transpose(1, 2) @ tf.unsqueeze(-1))[..., 0] - lo[view_sample]) / side[:, None]  # (B·V, 3) in voxels
+    o = eye[ray_view]
+    inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
+    t0, t1 = (box_lo[ray_sample] - o) * inv, (box_hi[ray_sample] - o) * inv
+    near = torch.minimum(t0, t1).amax(dim=-1).clamp_min(0.0)
+    far = torch.maximum(t0, t1).amin(dim=-1)
+    count = max(int(((far - near).clamp_min(0).amax() / step).ceil()) + 1, 1)
+    depth = near[:, None] + torch.arange(count, device=dev, dtype=torch.float32)[None, :] * step  # (rays, S)
+    ok = depth <= far[:, None]
+    flat = (ray_sample * n)[:, None].expand(-1, count).clone()
+    for axis, mult in enumerate((res * res, res, 1)):
+        g = torch.floor(torch.addcmul(o[:, axis : axis + 1], d[:, axis : axis + 1], depth)).to(torch.int32)
+        ok &= (g >= 0) & (g < res)
+        flat += g.clamp_(0, res - 1) * mult
+    ok_cand = ok & in_hull.flatten()[flat]
+    bounds = torch.searchsorted(ray_view, torch.arange(b * v + 1, device=dev)).tolist()
+    out = out.flatten()
+    for i in range(b * v):
+        lo_i, hi_i = bounds[i], bounds[i + 1]
+        if lo_i == hi_i:
+            continue
+        f = flat[lo_i:hi_i]
+        prob = torch.where(ok[lo_i:hi_i], out[f], -1.0)
+        unexplained = prob.amax(dim=-1) < threshold
+        cand = torch.where(ok_cand[lo_i:hi_i], prob, -1.0)[unexplained]
+        if not len(cand):
+            continue
+        best, j = cand.max(dim=-1)
+        pick = torch.unique(f[unexplained].gather(1, j[:, None])[:, 0][best >= 0])
+        if len(pick):
+            out[pick] = torch.clamp(out[pick], min=value)
+            filled[i // v] += len(pick)
+    return out.view_as(volume).to(volume.dtype), filled
+
+
+def _first(x: Tensor) -> Tensor:
+    """Index of the first ``True`` along the last dimension of a bool tensor (its length where there is none)."""
+    i = x.to(torch.uint8).argmax(dim=-1)
+    return torch.where(x.gather(-1, i.unsqueeze(-1))[..., 0], i, torch.full_like(i, x.shape[-1]))

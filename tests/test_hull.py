@@ -12,7 +12,7 @@ import torch
 
 from calib import Cameras
 from calib.cameras import look_at
-from calib.hull import carve, silhouette_samples, visual_hull
+from calib.hull import carve, silhouette_fill, silhouette_samples, visual_hull
 from p2v.grid import GridPlacement
 
 GRID = GridPlacement(32)  # [-0.5, 0.5]³, voxel 1/32
@@ -56,10 +56,14 @@ def sphere_hits(radius: float):
     return hits
 
 
-def box_hits(half: float):
+def box_hits(half: float, lo=None, hi=None):
+    """Rays meeting the cube ``[-half, half]³`` (or the box ``[lo, hi]``)."""
+    lo = np.full(3, -half) if lo is None else np.asarray(lo, float)
+    hi = np.full(3, half) if hi is None else np.asarray(hi, float)
+
     def hits(o, d):
         with np.errstate(divide="ignore", invalid="ignore"):
-            t1, t2 = (-half - o) / d, (half - o) / d
+            t1, t2 = (lo - o) / d, (hi - o) / d
         near = np.nanmax(np.minimum(t1, t2), axis=1)
         far = np.nanmin(np.maximum(t1, t2), axis=1)
         return (far > near) & (far > 0)
@@ -213,3 +217,74 @@ def test_the_sparse_table_max_filter_equals_max_pooling(r):
     x = (torch.rand(3, 1, 40, 57) > 0.95).float() * torch.rand(3, 1, 40, 57)
     for dim, kernel, pad in ((-2, (2 * r + 1, 1), (r, 0)), (-1, (1, 2 * r + 1), (0, r))):
         assert torch.equal(_max_filter_1d(x, r, dim), F.max_pool2d(x, kernel, stride=1, padding=pad))
+
+
+def _fill_inputs(cams: Cameras, masks: torch.Tensor):
+    """``silhouette_fill``'s camera, grid and touching-hull arguments for one sample."""
+    centres = GRID.centers()[None]
+    args = [x[None].float() for x in (cams.K, cams.R, cams.t, cams.size)]
+    hull = carve(masks[None, :, None], *args, centres, footprint=True).hull
+    return hull, masks[None, :, None], args, centres
+
+
+def test_fill_puts_back_a_thin_rod_the_reconstruction_missed():
+    """A rod one voxel thick (x from 4 to 27 at y = z = 16), seen from far along +y, +z and −x (the rays
+    parallel to the axes: a perspective ray that clips an end voxel's corner between two samples of
+    the march lands in the next voxel, which the touching hull holds too): a reconstruction
+    that believes in it only at 0.2 (below the 0.3 it is read at; 0.1 elsewhere in the hull) explains
+    none of its silhouettes; filled, every rod voxel is raised to 0.5 and nothing else is, and the
+    result explains every silhouette (a second fill raises nothing)."""
+    cams = axis_cameras(["+y", "+z", "-x"], distance=50.0, size=128, half_width=0.6)
+    lo, hi = np.array([4, 16, 16]) / 32 - 0.5, np.array([28, 17, 17]) / 32 - 0.5
+    masks = ray_cast(cams, box_hits(0, lo, hi))
+    hull, m, args, centres = _fill_inputs(cams, masks)
+    rod = torch.zeros(32, 32, 32, dtype=torch.bool)
+    rod[4:28, 16, 16] = True
+    assert bool(hull[0][rod].ge(0.5).all())
+    volume = torch.where(rod, 0.2, 0.1 * hull[0])[None]
+    out, filled = silhouette_fill(volume, hull, m, *args, centres)
+    assert bool(out[0][rod].ge(0.5).all())
+    assert int(filled[0]) == int(rod.sum()) == int((out > volume).sum())
+    again, more = silhouette_fill(out, hull, m, *args, centres)
+    assert int(more[0]) == 0 and torch.equal(again, out)
+
+
+def test_fill_leaves_a_reconstruction_that_explains_its_silhouettes():
+    """The cube [-0.25, 0.25]³ from six axis views, reconstructed exactly (1 inside, 0 outside): every
+    silhouette ray passes through an occupied voxel, nothing is raised."""
+    cams = axis_cameras(AXES, distance=2.0, half_width=0.6)
+    masks = ray_cast(cams, box_hits(0.25))
+    hull, m, args, centres = _fill_inputs(cams, masks)
+    volume = (GRID.centers().abs() < 0.25).all(-1).float()[None]
+    out, filled = silhouette_fill(volume, hull, m, *args, centres)
+    assert int(filled[0]) == 0 and torch.equal(out, volume)
+
+
+def test_fill_raises_the_likeliest_voxel_on_the_ray_inside_the_hull():
+    """One view straight down −z onto a single voxel's silhouette column: of the voxels on that ray, the
+    one the reconstruction finds likeliest (0.25 at z = 20, against 0.2 at z = 10 and 0.28 outside the
+    hull) is the one raised; a batch of two samples is filled each on its own."""
+    cams = axis_cameras(["+z"], distance=50.0, size=128, half_width=0.5)
+    lo, hi = np.array([16, 16, 0]) / 32 - 0.5, np.array([17, 17, 32]) / 32 - 0.5
+    masks = ray_cast(cams, box_hits(0, lo, hi))
+    hull, m, args, centres = _fill_inputs(cams, masks)
+    hull = hull.clone()
+    hull[0, 16, 16, 25] = 0.0  # this voxel outside the hull
+    volume = torch.zeros(1, 32, 32, 32)
+    volume[0, 16, 16, 10], volume[0, 16, 16, 20], volume[0, 16, 16, 25] = 0.2, 0.25, 0.28
+    two = [torch.cat([x, x]) for x in (volume, hull, m, *args, centres)]
+    two[0] = torch.cat([volume, torch.zeros_like(volume)])
+    out, filled = silhouette_fill(*two)
+    assert filled.tolist() == [1, 1]
+    assert out[0, 16, 16, [10, 20, 25]].tolist() == pytest.approx([0.2, 0.5, 0.28])
+    assert torch.equal(out[0] > volume[0], torch.nn.functional.one_hot(torch.tensor(16 * 1024 + 16 * 32 + 20), 32**3).view(32, 32, 32).bool())
+    assert int((out[1] > 0).sum()) == 1  # the empty sample: some voxel of the column raised, nothing else
+
+
+def test_fill_contract():
+    cams = axis_cameras(["+z"], distance=2.0, size=16)
+    hull, m, args, centres = _fill_inputs(cams, torch.ones(1, 16, 16))
+    with pytest.raises(ValueError, match="value must be above threshold"):
+        silhouette_fill(hull, hull, m, *args, centres, threshold=0.5, value=0.5)
+    with pytest.raises(ValueError, match="masks must be"):
+        silhouette_fill(hull, hull, m[:, :, 0], *args, centres)
