@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from calib.hull import footprint_samples, grid_center_and_voxel
+from calib.hull import footprint_samples, grid_center_and_voxel, silhouette_fill
 from lsm_fusion.gru import ConvGRU3d
 from lsm_fusion.unet2d import build_image_encoder
 from lsm_fusion.unet3d import UNet3d, conv3d_bn_relu
@@ -127,6 +127,14 @@ class LSMConfig:
             outside them above all (at one and two views, where the prior's weight is high).
             ``()`` (the default): none. An inference choice, chosen last by
             ``scripts/bench_prior_gate.py``; a factor, so it commutes with both averages.
+        silhouette_fill: with masks: per view count, whether the output is made to explain every
+            silhouette, the very last step (:func:`calib.hull.silhouette_fill`): on each ray of a
+            silhouette pixel that passes through no voxel at :data:`FILL_THRESHOLD` or above, the
+            likeliest voxel inside the touching hull is raised to :data:`FILL_VALUE`. The other half
+            of the hull's condition (``hull_clip`` takes out what no silhouette allows; this puts
+            in what every silhouette demands): thin parts the network misses but the silhouettes
+            show. ``()`` (the default): never. An inference choice, with ``hull_clip`` by
+            ``scripts/bench_prior_gate.py``.
         prior_views: the prior is Pix2Vox++'s reconstruction from at most this many of the views,
             evenly spaced in their order (:func:`p2v.routes.prior_view_indices`; 0: all of them),
             where it is computed for this model alone (``p2v eval``, the benchmarks). Pix2Vox++
@@ -159,6 +167,7 @@ class LSMConfig:
     hull_blend_level: float = 0.25
     prior_views: int = 0
     hull_clip: tuple[float, ...] = ()
+    silhouette_fill: tuple[bool, ...] = ()
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -189,6 +198,11 @@ class LSMConfig:
         if not 0.0 <= self.hull_blend_level <= 1.0:
             raise ValueError(f"hull_blend_level must be in [0, 1], got {self.hull_blend_level}")
         self._fractions("hull_clip", "hull_clip weights", self.needs_masks, "silhouette_input or hull_input (the model takes masks)")
+        if any(x not in (0, 1) for x in self.silhouette_fill):
+            raise ValueError(f"silhouette_fill must be true/false per view count, got {list(self.silhouette_fill)}")
+        object.__setattr__(self, "silhouette_fill", tuple(bool(x) for x in self.silhouette_fill))
+        if self.silhouette_fill and not self.needs_masks:
+            raise ValueError("silhouette_fill needs silhouette_input or hull_input (the model takes masks)")
         if int(self.prior_views) != self.prior_views or self.prior_views < 0 or (self.prior_views and not self.prior_input):
             raise ValueError(f"prior_views must be a whole number >= 0 (0: all views), and needs prior_input; got {self.prior_views}")
         object.__setattr__(self, "prior_views", int(self.prior_views))
@@ -218,6 +232,10 @@ class LSMConfig:
     def hull_clip_weight(self, views: int) -> float:
         """``c`` of ``hull_clip`` for ``views`` views (0 without one)."""
         return self._at_views(self.hull_clip, views)
+
+    def fills(self, views: int) -> bool:
+        """Whether the output is made to explain every silhouette at ``views`` views (``silhouette_fill``)."""
+        return bool(self._at_views(self.silhouette_fill, views))
 
     def hull_blend_weight(self, views: int) -> float:
         """The hull's weight in the output at ``views`` views (``hull_blend``; 0 without)."""
@@ -252,6 +270,7 @@ class LSMConfig:
         d["prior_blend"] = list(d["prior_blend"])
         d["hull_levels"] = list(d["hull_levels"])
         d["hull_blend"] = list(d["hull_blend"])
+        d["silhouette_fill"] = list(d["silhouette_fill"])
         return d
 
     @staticmethod
@@ -263,6 +282,8 @@ class LSMConfig:
         return LSMConfig(**d)
 
 
+FILL_THRESHOLD = 0.3  # silhouette_fill: the occupancy threshold reconstructions are read at (p2v reconstruct's default)
+FILL_VALUE = 0.5  # silhouette_fill: what a voxel a silhouette demands is raised to
 _LOGIT_EPS = 1e-4  # probabilities clamped to [eps, 1 - eps] before an average of logits (prior_blend_logit)
 
 
@@ -299,6 +320,8 @@ class LSMOutput:
             hull (``LSMConfig.hull_blend``); ``None`` where no weight applies.
         hull_clip: the weight ``c`` of ``LSMConfig.hull_clip`` the output was multiplied with the hull
             at (0: not).
+        filled: ``(B,)`` the number of voxels ``LSMConfig.silhouette_fill`` raised so that the output
+            explains every silhouette; ``None`` where it does not apply.
     """
 
     logits: Tensor
@@ -309,6 +332,7 @@ class LSMOutput:
     prior_blended: Tensor | None = None
     hull_blended: Tensor | None = None
     hull_clip: float = 0.0
+    filled: Tensor | None = None
 
 
 class LSMFusionNet(nn.Module):
@@ -430,7 +454,13 @@ class LSMFusionNet(nn.Module):
             volume = volume * (1.0 - wc + wc * h.to(volume.dtype))
         else:
             wc = 0.0
-        if wc > 0 or any(m is not None and bool(m.any()) for m in (blended, hull_blended)):
+        filled = None
+        if cfg.fills(images.shape[1]) and samples is not None:
+            b, v = images.shape[:2]
+            h = hull if hull is not None else samples.reshape(b, v, *samples.shape[1:]).prod(dim=1)
+            centers = grid_centers(grid_translate.to(torch.float32), grid_scale.to(torch.float32), cfg.resolution)
+            volume, filled = silhouette_fill(volume, h, masks, K, R, t, image_size, centers, threshold=FILL_THRESHOLD, value=FILL_VALUE)
+        if wc > 0 or filled is not None or any(m is not None and bool(m.any()) for m in (blended, hull_blended)):
             logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)  # the averaged output's logits
         return LSMOutput(
             logits=logits,
@@ -441,6 +471,7 @@ class LSMFusionNet(nn.Module):
             prior_blended=blended,
             hull_blended=hull_blended,
             hull_clip=float(wc),
+            filled=filled,
         )
 
     def fused_grid(

@@ -555,6 +555,8 @@ def reconstruct(
         report["hull_blend"] = rec.info["hull_blend"]
     if "hull_clip" in rec.info:  # multiplied with the visual hull (LSMConfig.hull_clip)
         report["hull_clip"] = rec.info["hull_clip"]
+    if "silhouette_fill" in rec.info:  # made to explain every silhouette (LSMConfig.silhouette_fill)
+        report["silhouette_fill"] = rec.info["silhouette_fill"]
     rec.report, rec.images, rec.names, rec.threshold = report, views.shown, names, threshold
     if rec.colmap_similarity is not None and rec.colmap_points is not None and len(rec.colmap_points):
         _sparse_point_fit(rec)

@@ -226,6 +226,9 @@ def reconstruct_calibrated(
     if getattr(out, "hull_clip", 0.0) > 0:
         # then multiplied by (1 − c) + c·(the touching visual hull): what no silhouette allows taken out
         info["hull_clip"] = {"weight": out.hull_clip}
+    if getattr(out, "filled", None) is not None:
+        # then every silhouette pixel no voxel explained got its likeliest voxel (LSMConfig.silhouette_fill)
+        info["silhouette_fill"] = {"voxels": int(out.filled[0])}
     return Reconstruction(prob, placement, "calibrated", info)
 
 

@@ -20,10 +20,12 @@ The same records choose the two averages of ``LSMConfig``: with the prior (``pri
 from a containment ``prior_blend_containment``) and, for the outputs not averaged with the
 prior (objects unlike the categories), with the visual hull carved at a quarter of a voxel's
 footprint (``hull_blend``); per view count, the weights with the highest mean IoU on the
-``--select`` set, in that order. Last, the factor with the touching hull (``hull_clip``): the
-model with those choices reconstructs the ``--select`` set again and, per view count, the
-weight ``c`` of ``output·(1 − c + c·hull)`` with the highest mean IoU is chosen; every other set
-is reconstructed with the choices once more and reports the result with and without it.
+``--select`` set, in that order. Last, the factor with the touching hull (``hull_clip``) and
+the fill that makes the output explain every silhouette (``silhouette_fill``): the model with
+those choices reconstructs the ``--select`` set again and, per view count, the weight ``c`` of
+``output·(1 − c + c·hull)`` and whether to fill after it, jointly, with the highest mean IoU are
+chosen; every other set is reconstructed with the choices once more and reports the result with
+and without them.
 
     python scripts/bench_prior_gate.py --checkpoint p2v/weights/lsm-ctx-fusion-32 \\
         --select data/train:val data/val_clusters:val --select-max-objects-per-category 3 16 \\
@@ -76,7 +78,8 @@ def measure(
     from p2v.data.r2n2 import R2N2Dataset, collate
     from p2v.metrics import iou
 
-    from calib.hull import carve
+    from calib.hull import carve, silhouette_fill
+    from lsm_fusion.model import FILL_THRESHOLD, FILL_VALUE
     from lsm_fusion.unproject import grid_centers
 
     res = model.config.resolution
@@ -95,8 +98,15 @@ def measure(
                     chosen = _with_config(model, final, *args, masks=masks, prior=p).volume.float()
                     touching = carve(masks.float(), *[batch[k][:, :v].float() for k in ("K", "R", "t", "image_size")], grid_centers(batch["grid_translate"].float(), batch["grid_scale"].float(), res), footprint=model.config.hull_footprint).hull
                     clip = [float(iou(chosen * (1 - c + c * touching), gt, thresholds=(0.3,))[0, 0]) for c in CLIP_GRID]
+                    # the same, then made to explain every silhouette (LSMConfig.silhouette_fill)
+                    cams_f = [batch[k][:, :v].float() for k in ("K", "R", "t", "image_size")]
+                    centers_f = grid_centers(batch["grid_translate"].float(), batch["grid_scale"].float(), res)
+                    clip_fill = [
+                        float(iou(silhouette_fill(chosen * (1 - c + c * touching), touching, masks, *cams_f, centers_f, threshold=FILL_THRESHOLD, value=FILL_VALUE)[0], gt, thresholds=(0.3,))[0, 0])
+                        for c in CLIP_GRID
+                    ]
                     if only_final:
-                        rec["views"][v] = {"clip": clip}
+                        rec["views"][v] = {"clip": clip, "clip_fill": clip_fill}
                         continue
                 with_p = model(*args, masks=masks, prior=p)
                 without = model(*args, masks=masks, prior=None)
@@ -116,7 +126,7 @@ def measure(
                 **{f"hull_{k}": [float(iou(((1 - w) * out.volume.float() + w * hull), gt, thresholds=(0.3,))[0, 0]) for w in HULL_BLEND_GRID] for k, out in (("with", with_p), ("without", without))},
             }
             if final is not None:
-                rec["views"][v]["clip"] = clip
+                rec["views"][v] |= {"clip": clip, "clip_fill": clip_fill}
         records.append(rec)
     return records
 
@@ -183,13 +193,13 @@ def per_view_blend(weights: dict[int, float], spaces: dict[int, str]) -> tuple[t
 
 
 def chosen_config(cfg, results: dict[str, Any]):
-    """``cfg`` with the gate and both averages of ``results`` (no ``hull_clip``)."""
+    """``cfg`` with the gate and both averages of ``results`` (no ``hull_clip``, no ``silhouette_fill``)."""
     import dataclasses
 
     tau, blend, blend_from, hull = _summary_args(results)
     prob, logit = per_view_blend(blend, _spaces(results))
     return dataclasses.replace(
-        cfg, prior_gate=tau, prior_blend=prob, prior_blend_logit=logit, prior_blend_containment=blend_from, hull_blend=per_view(hull), hull_clip=()
+        cfg, prior_gate=tau, prior_blend=prob, prior_blend_logit=logit, prior_blend_containment=blend_from, hull_blend=per_view(hull), hull_clip=(), silhouette_fill=()
     )
 
 
@@ -199,6 +209,34 @@ def choose_clip(records: list[dict[str, Any]], views: list[int]) -> dict[int, fl
     if not records or "clip" not in records[0]["views"][views[0]]:
         return {v: 0.0 for v in views}
     return {v: float(CLIP_GRID[int(np.argmax(np.mean([r["views"][v]["clip"] for r in records], axis=0)))]) for v in views}
+
+
+def choose_final(records: list[dict[str, Any]], views: list[int]) -> tuple[dict[int, float], dict[int, bool]]:
+    """Per view count, the weight of ``hull_clip`` and whether to fill (``silhouette_fill``) with the
+    highest mean IoU on the records' ``"clip"`` and ``"clip_fill"``, jointly (ties: no fill, the
+    lowest weight); without ``"clip_fill"`` (older runs) :func:`choose_clip` and no fill."""
+    if not records or "clip_fill" not in records[0]["views"][views[0]]:
+        return choose_clip(records, views), {v: False for v in views}
+    clip, fill = {}, {}
+    for v in views:
+        cands = [(float(np.mean([r["views"][v][key][k] for r in records])), -int(f), -k, f, k) for f, key in ((False, "clip"), (True, "clip_fill")) for k in range(len(CLIP_GRID))]
+        *_, fill[v], k = max(cands)
+        clip[v] = float(CLIP_GRID[k])
+    return clip, fill
+
+
+def per_view_flags(flags: dict[int, bool]) -> tuple[bool, ...]:
+    """Flags chosen at some view counts as an ``LSMConfig`` tuple for 1 … max: a count between two
+    measured ones takes the lower one's; ``()`` where none is set."""
+    if not any(flags.values()):
+        return ()
+    known = sorted(flags)
+    return tuple(bool(flags[max([k for k in known if k <= v], default=known[0])]) for v in range(1, known[-1] + 1))
+
+
+def _fills(results: dict[str, Any]) -> dict[int, bool]:
+    """Per view count, whether the final output is filled (older results: never)."""
+    return {int(v): bool(f) for v, f in results.get("silhouette_fill", {}).get("views", {}).items()}
 
 
 def gated(
@@ -297,6 +335,7 @@ def summarise(
     hull: dict[int, float] | None = None,
     clip: dict[int, float] | None = None,
     spaces: dict[int, str] | None = None,
+    fill: dict[int, bool] | None = None,
 ) -> dict[str, Any]:
     out = {}
     for v in views:
@@ -320,6 +359,10 @@ def summarise(
         if clip is not None and rows and "clip" in rows[0]:
             k = CLIP_GRID.index(round(clip.get(v, 0.0), 1))
             out[v] |= {"final_no_clip": float(np.mean([r["clip"][0] for r in rows])), "final": float(np.mean([r["clip"][k] for r in rows]))}
+            if "clip_fill" in rows[0]:
+                out[v] |= {"final_no_fill": out[v]["final"], "final_filled": float(np.mean([r["clip_fill"][k] for r in rows])), "fill": bool((fill or {}).get(v, False))}
+                if out[v]["fill"]:
+                    out[v]["final"] = out[v]["final_filled"]
     return out
 
 
@@ -378,6 +421,8 @@ def main(argv: list[str] | None = None) -> int:
     from p2v.models.inference import inference_model
     from p2v.routes import UncalibratedPrior
 
+    from lsm_fusion.model import FILL_THRESHOLD, FILL_VALUE
+
     torch.set_num_threads(args.threads)
     if args.from_records:
         return report_from_records(args)
@@ -387,8 +432,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{args.checkpoint}: needs a calibrated model with prior_input and hull_input")
     if cfg.prior_gate or cfg.prior_blend or cfg.prior_blend_logit or cfg.hull_blend:
         raise SystemExit(f"{args.checkpoint} already gates or averages its output (prior_gate / prior_blend / hull_blend); measure the model without them")
-    if cfg.hull_clip:
-        raise SystemExit(f"{args.checkpoint} already multiplies its output with the hull (hull_clip); measure the model without it")
+    if cfg.hull_clip or cfg.silhouette_fill:
+        raise SystemExit(f"{args.checkpoint} already multiplies its output with the hull or fills it (hull_clip / silhouette_fill); measure the model without them")
     if args.prior_views is not None:
         import dataclasses
 
@@ -405,16 +450,17 @@ def main(argv: list[str] | None = None) -> int:
     again = [r for root, split, cap in select for r in measure(model, prior, root, split, args.views, cap, final=final, only_final=True)]
     for r, f in zip(sel, again):
         for v in args.views:
-            r["views"][v]["clip"] = f["views"][v]["clip"]
-    clip = choose_clip(sel, args.views)
+            r["views"][v] |= f["views"][v]
+    clip, fill = choose_final(sel, args.views)
     results["hull_clip"] = {"weights": {str(v): w for v, w in clip.items()}, "grid": list(CLIP_GRID)}
+    results["silhouette_fill"] = {"views": {str(v): f for v, f in fill.items()}, "threshold": FILL_THRESHOLD, "value": FILL_VALUE}
     tau, blend, blend_from, hull = _summary_args(results)
     spaces = _spaces(results)
     results |= {
         "select": {
             "name": "+".join(f"{Path(root).name}:{split}" for root, split, _ in select),
-            "summary": summarise(sel, args.views, tau, blend, blend_from, hull, clip, spaces),
-            "parts": {f"{Path(root).name}:{split}": {"objects": len(part), "summary": summarise(part, args.views, tau, blend, blend_from, hull, clip, spaces)} for (root, split, _), part in zip(select, parts)},
+            "summary": summarise(sel, args.views, tau, blend, blend_from, hull, clip, spaces, fill),
+            "parts": {f"{Path(root).name}:{split}": {"objects": len(part), "summary": summarise(part, args.views, tau, blend, blend_from, hull, clip, spaces, fill)} for (root, split, _), part in zip(select, parts)},
             "records": sel,
         },
         "sets": {},
@@ -426,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
         name, _, spec = item.partition("=")
         root, split = _parse_root(spec, "test")
         recs = measure(model, prior, root, split, args.views, args.max_objects_per_category, final=final)
-        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau, blend, blend_from, hull, clip, _spaces(results)), "records": recs}
+        results["sets"][name] = {"root": Path(root).name, "split": split, "summary": summarise(recs, args.views, tau, blend, blend_from, hull, clip, _spaces(results), fill), "records": recs}
         results["seconds"] = time.perf_counter() - t0
         write_json(out.with_suffix(".json"), results)
     results["seconds"] = time.perf_counter() - t0
@@ -446,15 +492,17 @@ def report_from_records(args) -> int:
     results = {**{k: old[k] for k in ("checkpoint", "machine", "note", "prior_views") if k in old}, "views": views, **choose(sel, views)}
     # The records' "clip" values are of the model with the old run's choices: valid only if these are the same.
     same = all(results.get(k) == old.get(k) for k in ("threshold", "blend", "hull_blend"))  # (a "space" entry counts: older runs had none)
-    clip = choose_clip(sel, views) if same else {v: 0.0 for v in views}
+    clip, fill = choose_final(sel, views) if same else ({v: 0.0 for v in views}, {v: False for v in views})
     if not same:
         for r in sel:
             for x in r["views"].values():
                 x.pop("clip", None)
+                x.pop("clip_fill", None)
     results["hull_clip"] = {"weights": {str(v): w for v, w in clip.items()}, "grid": list(CLIP_GRID)}
+    results["silhouette_fill"] = {"views": {str(v): f for v, f in fill.items()}, **{k: old.get("silhouette_fill", {}).get(k) for k in ("threshold", "value") if k in old.get("silhouette_fill", {})}}
     tau, blend, blend_from, hull = _summary_args(results)
     results |= {
-        "select": {"name": old["select"]["name"], "summary": summarise(sel, views, tau, blend, blend_from, hull, clip, _spaces(results)), "records": sel},
+        "select": {"name": old["select"]["name"], "summary": summarise(sel, views, tau, blend, blend_from, hull, clip, _spaces(results), fill), "records": sel},
         "sets": {},
         "from_records": Path(args.from_records).name,
     }
@@ -464,7 +512,8 @@ def report_from_records(args) -> int:
             for r in recs:
                 for x in r["views"].values():
                     x.pop("clip", None)
-        results["sets"][name] = {**{k: entry[k] for k in ("root", "split") if k in entry}, "summary": summarise(recs, views, tau, blend, blend_from, hull, clip, _spaces(results)), "records": recs}
+                    x.pop("clip_fill", None)
+        results["sets"][name] = {**{k: entry[k] for k in ("root", "split") if k in entry}, "summary": summarise(recs, views, tau, blend, blend_from, hull, clip, _spaces(results), fill), "records": recs}
     finish(results, views, Path(args.out))
     return 0
 
@@ -484,11 +533,12 @@ def finish(results: dict[str, Any], views: list[int], out: Path) -> None:
         + " ".join(f"{v}v {w:.1f}{' (logits)' if _spaces(results).get(v) == 'logit' else ''}" for v, w in blend.items())
         + ", with the hull elsewhere at " + " ".join(f"{v}v {w:.1f}" for v, w in hull.items())
         + ", times the hull at " + " ".join(f"{v}v {w:.1f}" for v, w in results.get("hull_clip", {}).get("weights", {}).items())
+        + ", filled at " + (" ".join(f"{v}v" for v, f in _fills(results).items() if f) or "no view count")
         + f" (chosen on {results['select']['name']})"
     )
     for name, entry in [(results["select"]["name"], results["select"])] + list(results["sets"].items()):
         s = entry["summary"]
-        print(f"{name}: " + "  ".join(f"{v}v with {s[v]['with_prior']:.3f} without {s[v]['without_prior']:.3f} gated {s[v]['gated']:.3f} (out {s[v]['share_gated_out']:.0%}) +average {s[v]['gated_blend']:.3f} ({s[v]['share_blended']:.0%}) +hull {s[v]['gated_blend_hull']:.3f} ({s[v]['share_hull_blended']:.0%}) final {s[v].get('final', float('nan')):.3f} prior {s[v]['prior_alone']:.3f}" for v in views))
+        print(f"{name}: " + "  ".join(f"{v}v with {s[v]['with_prior']:.3f} without {s[v]['without_prior']:.3f} gated {s[v]['gated']:.3f} (out {s[v]['share_gated_out']:.0%}) +average {s[v]['gated_blend']:.3f} ({s[v]['share_blended']:.0%}) +hull {s[v]['gated_blend_hull']:.3f} ({s[v]['share_hull_blended']:.0%}) final {s[v].get('final', float('nan')):.3f} (unfilled {s[v].get('final_no_fill', float('nan')):.3f}) prior {s[v]['prior_alone']:.3f}" for v in views))
 
 
 if __name__ == "__main__":

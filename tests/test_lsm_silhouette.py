@@ -521,6 +521,58 @@ def test_hull_clip_multiplies_the_output_with_the_touching_hull_last():
     torch.testing.assert_close(torch.sigmoid(out.logits), out.volume, atol=1e-4, rtol=1e-3)
 
 
+def test_silhouette_fill_makes_the_output_explain_every_silhouette_last():
+    """``silhouette_fill``: per view count, :func:`calib.hull.silhouette_fill` of the output (after the
+    factor with the hull) with the model's own hull, at the threshold reconstructions are read at; the
+    logits follow the volume and ``filled`` counts the voxels raised (``None`` where it is off)."""
+    from calib.hull import carve, silhouette_fill
+    from lsm_fusion.model import FILL_THRESHOLD, FILL_VALUE
+
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="silhouette_fill needs"):
+        LSMConfig(**SMALL, silhouette_fill=(True,))
+    with pytest.raises(ValueError, match="true/false per view count"):
+        LSMConfig(**SMALL, hull_input=True, silhouette_fill=(0.5,))
+    cfg = LSMConfig(**SMALL, hull_input=True, hull_clip=(0.5,))
+    filling = LSMConfig(**{**cfg.to_dict(), "silhouette_fill": [False, True]})
+    assert LSMConfig.from_dict(filling.to_dict()) == filling and [filling.fills(v) for v in (1, 2, 3)] == [False, True, True]
+    model = LSMFusionNet(cfg).eval()
+    with torch.no_grad():
+        model.unet3d.head.bias -= 2.0  # an output well below the threshold: much to fill
+    other = _with_weights_of(model, filling)
+    b = _batch(b=2, v=2)
+    b["masks"] = torch.zeros_like(b["masks"])
+    b["masks"][..., 16:48, 28:36] = 1.0  # a bar the untrained model does not explain
+    args = _forward_args(b)
+    with torch.no_grad():
+        plain, out = model(*args, masks=b["masks"]), other(*args, masks=b["masks"])
+        one = other(*[a[:, :1] if a.ndim > 2 and a.shape[1] == 2 else a for a in args], masks=b["masks"][:, :1])
+    centers = grid_centers(b["grid_translate"], b["grid_scale"], 32)
+    cams = [b[k] for k in ("K", "R", "t", "image_size")]
+    hull = carve(b["masks"], *cams, centers).hull
+    expected, filled = silhouette_fill(plain.volume, hull, b["masks"], *cams, centers, threshold=FILL_THRESHOLD, value=FILL_VALUE)
+    assert one.filled is None and plain.filled is None and int(filled.min()) > 0
+    assert torch.equal(out.filled, filled)
+    torch.testing.assert_close(out.volume, expected)
+    assert bool((out.volume >= plain.volume).all())
+    torch.testing.assert_close(torch.sigmoid(out.logits), out.volume, atol=1e-4, rtol=1e-3)
+
+
+def test_bench_prior_gate_chooses_the_fill_with_the_clip_jointly():
+    bpg = _bench_prior_gate()
+    grid = np.array(bpg.CLIP_GRID)
+    records = [
+        {"views": {1: {"clip": list(0.5 + 0.1 * grid), "clip_fill": list(0.45 + 0.1 * grid)}, 8: {"clip": list(0.8 - 0.2 * (grid - 0.3) ** 2), "clip_fill": list(0.82 - 0.2 * (grid - 0.6) ** 2)}}}
+        for _ in range(3)
+    ]
+    clip, fill = bpg.choose_final(records, [1, 8])
+    assert clip == {1: 1.0, 8: 0.6} and fill == {1: False, 8: True}
+    assert bpg.per_view_flags(fill) == (False,) * 7 + (True,) and bpg.per_view_flags({1: False}) == ()
+    assert bpg.choose_final([{"views": {1: {"clip": [0.5, 0.6]}}}], [1]) == ({1: 0.1}, {1: False})  # older records: no fill
+    s = bpg.summarise([{"views": {8: {"with": 0.5, "without": 0.4, "containment": 0.9, "blend": [0.5] * 11, **records[0]["views"][8]}}}], [8], 0.5, clip={8: 0.6}, fill={8: True})
+    assert s[8]["fill"] and s[8]["final"] == s[8]["final_filled"] == pytest.approx(0.82) and s[8]["final_no_fill"] == pytest.approx(0.8 - 0.2 * 0.09)
+
+
 def test_bench_prior_gate_chooses_the_hull_clip_last_and_spreads_weights_over_view_counts():
     bpg = _bench_prior_gate()
     grid = np.array(bpg.CLIP_GRID)
