@@ -328,15 +328,18 @@ def silhouette_fill(
     c = centers.float()
     center, side = grid_center_and_voxel(c, v)
     radius = _footprint_radius(flat_masks, Kf, Rf, tf, sizef, center, side, fraction=0.3)
-    # Every voxel centre in every view at once: one product with the (4, 3V) projection matrices.
-    scale = torch.tensor([w, h], dtype=torch.float32, device=dev) / sizef  # image -> mask pixels
-    P = Kf @ torch.cat([Rf, tf.unsqueeze(-1)], dim=-1)  # (B·V, 3, 4)
-    cam = torch.cat([c.reshape(b, n, 3), torch.ones(b, n, 1, device=dev)], dim=-1) @ P.view(b, v * 3, 4).transpose(1, 2)
-    cam = cam.view(b, n, v, 3).permute(0, 2, 1, 3).reshape(b * v, n, 3)
-    z = cam[..., 2]
-    px = torch.floor(cam[..., :2] / torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z).unsqueeze(-1) * scale[:, None, :]).long()
-    seen = (z > 0) & (px[..., 0] >= 0) & (px[..., 0] < w) & (px[..., 1] >= 0) & (px[..., 1] < h)
-    pixel = torch.where(seen, px[..., 1] * w + px[..., 0], torch.zeros_like(px[..., 0]))  # (B·V, n)
+    # Every voxel centre in every view at once, coordinates as rows (contiguous: the elementwise
+    # work below runs on whole rows).
+    scale = torch.tensor([w, h], dtype=torch.float32, device=dev) / sizef  # image -> mask pixels, (B·V, 2)
+    P = (Kf @ torch.cat([Rf, tf.unsqueeze(-1)], dim=-1)).view(b, v, 3, 4)
+    hom = torch.cat([c.reshape(b, n, 3), torch.ones(b, n, 1, device=dev)], dim=-1).transpose(1, 2)  # (B, 4, n)
+    cam = (P @ hom.unsqueeze(1)).view(b * v, 3, n)
+    z = cam[:, 2]
+    z_safe = torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z)
+    u = torch.floor(cam[:, 0] / z_safe * scale[:, :1]).long()
+    row = torch.floor(cam[:, 1] / z_safe * scale[:, 1:]).long()
+    seen = (z > 0) & (u >= 0) & (u < w) & (row >= 0) & (row < h)
+    pixel = torch.where(seen, row * w + u, torch.zeros_like(u))  # (B·V, n)
     inside = (flat_masks[:, 0] >= 0.5).flatten(1)  # (B·V, h·w)
     p0 = volume.reshape(b, n).float()
     in_hull = hull.reshape(b, n) >= 0.5
@@ -359,27 +362,30 @@ def silhouette_fill(
     box_lo = torch.stack([_first(a) for a in axes], dim=-1).float()
     box_hi = res - torch.stack([_first(a.flip(-1)) for a in axes], dim=-1).float()
     ray_sample = view_sample[ray_view]
-    pix = torch.stack([ray_pixel % w, ray_pixel // w], dim=-1).float() + 0.5
-    uvh = torch.cat([pix / scale[ray_view], torch.ones_like(pix[:, :1])], dim=-1)
-    to_world = Rf.transpose(1, 2) @ torch.linalg.inv(Kf)  # (B·V, 3, 3): pixel -> world direction
-    d = (to_world[ray_view] * uvh[:, None, :]).sum(dim=-1)
-    d = d / d.norm(dim=-1, keepdim=True)
+    # The open pixels' rays in voxel units from the grid's corner, coordinates as rows.
+    to_world = (Rf.transpose(1, 2) @ torch.linalg.inv(Kf)).reshape(b * v, 9).T[:, ray_view]  # (9, rays): pixel -> world direction
+    pu = ((ray_pixel % w).float() + 0.5) / scale[ray_view, 0]
+    pv = ((ray_pixel // w).float() + 0.5) / scale[ray_view, 1]
+    d = torch.stack([to_world[3 * k] * pu + to_world[3 * k + 1] * pv + to_world[3 * k + 2] for k in range(3)])  # (3, rays)
+    d = d / d.norm(dim=0, keepdim=True)
     lo = c[:, 0, 0, 0] - side[::v, None] / 2  # (B, 3) the grid's corner
     eye = ((-Rf.transpose(1, 2) @ tf.unsqueeze(-1))[..., 0] - lo[view_sample]) / side[:, None]  # (B·V, 3) in voxels
-    o = eye[ray_view]
+    o = eye.T[:, ray_view]  # (3, rays)
     inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
-    t0, t1 = (box_lo[ray_sample] - o) * inv, (box_hi[ray_sample] - o) * inv
-    near = torch.minimum(t0, t1).amax(dim=-1).clamp_min(0.0)
-    far = torch.maximum(t0, t1).amin(dim=-1)
+    t0, t1 = (box_lo.T[:, ray_sample] - o) * inv, (box_hi.T[:, ray_sample] - o) * inv
+    near = torch.minimum(t0, t1).amax(dim=0).clamp_min(0.0)
+    far = torch.maximum(t0, t1).amin(dim=0)
     count = max(int(((far - near).clamp_min(0).amax() / step).ceil()) + 1, 1)
     depth = near[:, None] + torch.arange(count, device=dev, dtype=torch.float32)[None, :] * step  # (rays, S)
     ok = depth <= far[:, None]
-    flat = (ray_sample * n)[:, None].expand(-1, count).clone()
+    # The voxel index of every sample, in float (exact below 2^24) and clamped into the grid
+    # (samples lie inside the box but for rounding at its far side).
+    flat = (ray_sample * n).float()[:, None].expand(-1, count).clone()
     for axis, mult in enumerate((res * res, res, 1)):
-        g = torch.floor(torch.addcmul(o[:, axis : axis + 1], d[:, axis : axis + 1], depth)).to(torch.int32)
-        ok &= (g >= 0) & (g < res)
-        flat += g.clamp_(0, res - 1) * mult
-    ok_cand = ok & in_hull.flatten()[flat]
+        g = torch.addcmul(o[axis, :, None], d[axis, :, None], depth).floor_().clamp_(0, res - 1)
+        flat.add_(g, alpha=mult)
+    flat = flat.long()
+    ok_cand = ok & in_hull.flatten().index_select(0, flat.flatten()).view_as(flat)
     bounds = torch.searchsorted(ray_view, torch.arange(b * v + 1, device=dev)).tolist()
     out = out.flatten()
     for i in range(b * v):
@@ -387,13 +393,13 @@ def silhouette_fill(
         if lo_i == hi_i:
             continue
         f = flat[lo_i:hi_i]
-        prob = torch.where(ok[lo_i:hi_i], out[f], -1.0)
-        unexplained = prob.amax(dim=-1) < threshold
-        cand = torch.where(ok_cand[lo_i:hi_i], prob, -1.0)[unexplained]
-        if not len(cand):
+        prob = torch.where(ok[lo_i:hi_i], out.index_select(0, f.flatten()).view_as(f), -1.0)
+        rows = (prob.amax(dim=-1) < threshold).nonzero()[:, 0]  # the rays still unexplained
+        if not len(rows):
             continue
+        cand = torch.where(ok_cand[lo_i:hi_i].index_select(0, rows), prob.index_select(0, rows), -1.0)
         best, j = cand.max(dim=-1)
-        pick = torch.unique(f[unexplained].gather(1, j[:, None])[:, 0][best >= 0])
+        pick = torch.unique(f.index_select(0, rows).gather(1, j[:, None])[:, 0][best >= 0])
         if len(pick):
             out[pick] = torch.clamp(out[pick], min=value)
             filled[i // v] += len(pick)

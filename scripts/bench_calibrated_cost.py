@@ -7,6 +7,12 @@ What a checkpoint needs is included in its time: the silhouettes' hull when it t
 and the uncalibrated reconstruction (the bundled Pix2Vox++/F) when it takes the prior.
 
     python scripts/bench_calibrated_cost.py old=OLD_CHECKPOINT new=NEW_CHECKPOINT --out docs/results/bench_calibrated_cost.json
+
+The views are synthetic by default (noise images, a box for every silhouette: nothing the model
+recognises, so the parts of the work that depend on the output, such as the rays
+``LSMConfig.silhouette_fill`` has to march, are near their worst); ``--data ROOT[:SPLIT]`` takes
+the first views of a data set's objects instead, one object after the other (e.g. the bundled
+example objects, ``p2v/examples/sample``), with their masks, cameras and grids.
 """
 
 from __future__ import annotations
@@ -32,12 +38,26 @@ def _inputs(views: int):
     return images, masks, cams
 
 
+def _objects(spec: str, views: int) -> list[tuple]:
+    """The model inputs of every object of data set ``ROOT[:SPLIT]`` at ``views`` views (fixed, the first ones)."""
+    from torch.utils.data import DataLoader
+
+    from p2v.data.augment import Preprocess
+    from p2v.data.r2n2 import R2N2Dataset, collate
+
+    root, _, split = spec.partition(":") if ":" in spec and not Path(spec).exists() else (spec, "", "")
+    ds = R2N2Dataset(root, split=split or "test", n_views=views, resolution=32, preprocess=Preprocess(train=False), random_views=False)
+    keys = ("images", "masks", "K", "R", "t", "image_size", "grid_translate", "grid_scale")
+    return [tuple(b[k].float() for k in keys) for b in DataLoader(ds, batch_size=1, collate_fn=collate)]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("models", nargs="+", help="LABEL=CHECKPOINT")
     ap.add_argument("--views", type=int, nargs="+", default=[1, 4, 8])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--data", default=None, metavar="ROOT[:SPLIT]", help="views of this data set's objects (default split: test) instead of synthetic ones")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -56,8 +76,19 @@ def main(argv: list[str] | None = None) -> int:
         nets[label] = (inference_model(model), meta)
     times: dict[str, dict[int, list[float]]] = {label: {v: [] for v in args.views} for label in nets}
 
+    objects = _objects(args.data, max(args.views)) if args.data else None
+    turn = {"k": 0}
+
+    def inputs(v: int) -> tuple:
+        """``(images, masks, K, R, t, image_size, grid_translate, grid_scale)`` of ``v`` views."""
+        if objects is None:
+            images, masks, cams = _inputs(v)
+            return images, masks, cams.K[None].float(), cams.R[None].float(), cams.t[None].float(), cams.size[None].float(), torch.full((1, 3), -0.5), torch.ones(1)
+        o = objects[turn["k"] % len(objects)]
+        return tuple(x[:, :v] if i < 6 else x for i, x in enumerate(o))
+
     def run(net, v: int) -> None:
-        images, masks, cams = _inputs(v)
+        images, masks, *geometry = inputs(v)
         cfg = net.config
         extra = {}
         with torch.inference_mode():
@@ -66,14 +97,14 @@ def main(argv: list[str] | None = None) -> int:
             if getattr(cfg, "prior_input", False):
                 extra["prior"] = prior(images, cfg.prior_views)
             with inference_autocast(net, "cpu"):
-                net(images, cams.K[None].float(), cams.R[None].float(), cams.t[None].float(), cams.size[None].float(),
-                    torch.full((1, 3), -0.5), torch.ones(1), **extra)
+                net(images, *geometry, **extra)
 
     for v in args.views:
         for net, _ in nets.values():
             run(net, v)  # warm-up
     prior_times: dict[int, list[float]] = {v: [] for v in args.views}
-    for _ in range(args.repeats):
+    for rep in range(args.repeats):
+        turn["k"] = rep
         for v in args.views:
             for label, (net, _) in nets.items():
                 t0 = time.perf_counter()
@@ -81,10 +112,11 @@ def main(argv: list[str] | None = None) -> int:
                 times[label][v].append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             with torch.inference_mode():
-                prior(_inputs(v)[0])
+                prior(inputs(v)[0])
             prior_times[v].append(time.perf_counter() - t0)
     result = {
         "machine": describe(),
+        "views": f"the first views of the objects of {Path(args.data.rpartition(':')[0] if ':' in args.data else args.data).name} ({len(objects)}), one per repeat" if objects else "synthetic (noise images, box silhouettes)",
         "note": "median seconds per object over repeats, checkpoints interleaved; includes the hull and the Pix2Vox++ prior (from LSMConfig.prior_views of the views) where the checkpoint takes them; prior_ms_per_object: Pix2Vox++ on all views",
         "models": {
             label: {
