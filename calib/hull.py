@@ -328,27 +328,29 @@ def silhouette_fill(
     c = centers.float()
     center, side = grid_center_and_voxel(c, v)
     radius = _footprint_radius(flat_masks, Kf, Rf, tf, sizef, center, side, fraction=0.3)
-    # Every voxel centre in every view at once, coordinates as rows (contiguous: the elementwise
-    # work below runs on whole rows).
     scale = torch.tensor([w, h], dtype=torch.float32, device=dev) / sizef  # image -> mask pixels, (B·V, 2)
-    P = (Kf @ torch.cat([Rf, tf.unsqueeze(-1)], dim=-1)).view(b, v, 3, 4)
-    hom = torch.cat([c.reshape(b, n, 3), torch.ones(b, n, 1, device=dev)], dim=-1).transpose(1, 2)  # (B, 4, n)
-    cam = (P @ hom.unsqueeze(1)).view(b * v, 3, n)
-    z = cam[:, 2]
-    z_safe = torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z)
-    u = torch.floor(cam[:, 0] / z_safe * scale[:, :1]).long()
-    row = torch.floor(cam[:, 1] / z_safe * scale[:, 1:]).long()
-    seen = (z > 0) & (u >= 0) & (u < w) & (row >= 0) & (row < h)
-    pixel = torch.where(seen, row * w + u, torch.zeros_like(u))  # (B·V, n)
     inside = (flat_masks[:, 0] >= 0.5).flatten(1)  # (B·V, h·w)
     p0 = volume.reshape(b, n).float()
     in_hull = hull.reshape(b, n) >= 0.5
     view_sample = torch.arange(b * v, device=dev) // v
     # The rays worth marching: silhouette pixels no occupied voxel's inscribed footprint covers.
     # Found once against the volume as it comes: what earlier views raise only adds cover, and
-    # the march below sees it.
-    occupied = (p0[view_sample] >= threshold) & seen
-    covered = torch.zeros(b * v, h * w, device=dev).scatter_reduce_(1, pixel, occupied.float(), "amax")
+    # the march below sees it. Only the occupied voxels are projected.
+    occ_sample, occ_voxel = (p0 >= threshold).nonzero(as_tuple=True)
+    P = (Kf @ torch.cat([Rf, tf.unsqueeze(-1)], dim=-1)).view(b, v * 3, 4)
+    counts = torch.bincount(occ_sample, minlength=b).tolist()
+    cam = torch.cat([
+        torch.addmm(P[s, :, 3], c[s].reshape(n, 3)[vox], P[s, :, :3].T)  # (O_s, 3V): every view of the sample at once
+        for s, vox in enumerate(occ_voxel.split(counts))
+    ]).view(-1, v, 3).permute(1, 2, 0)  # (V, 3, O)
+    z = cam[:, 2]
+    z_safe = torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z)
+    views = occ_sample[None, :] * v + torch.arange(v, device=dev)[:, None]  # (V, O): the flat view of each
+    u = torch.floor(cam[:, 0] / z_safe * scale[views, 0]).long()
+    row = torch.floor(cam[:, 1] / z_safe * scale[views, 1]).long()
+    seen = (z > 0) & (u >= 0) & (u < w) & (row >= 0) & (row < h)
+    covered = torch.zeros(b * v, h * w, dtype=torch.uint8, device=dev)
+    covered.view(-1)[(views * (h * w) + row * w + u)[seen]] = 1
     covered = _grow(covered.view(b * v, 1, h, w), radius).view(b * v, h * w)
     ray_view, ray_pixel = (inside & (covered == 0)).nonzero(as_tuple=True)
     out = p0.clone()
