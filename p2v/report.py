@@ -338,6 +338,13 @@ def build_report_html(
         share = f"; {100 * prior['containment']:.0f} % of it inside the visual hull" if isinstance(prior.get("containment"), (int, float)) and prior.get("used") else ""
         mix = f"; the output averages it in at weight {prior['blend']:g}" if isinstance(prior.get("blend"), (int, float)) else ""
         facts.append(("uncalibrated prior (Pix2Vox++)", used + share + mix))
+    # the calibrated model's last inference steps with the silhouettes (LSMConfig.hull_blend, hull_clip, silhouette_fill)
+    if isinstance((report.get("hull_blend") or {}).get("weight"), (int, float)):
+        facts.append(("averaged with the visual hull", f"weight {report['hull_blend']['weight']:g}"))
+    if isinstance((report.get("hull_clip") or {}).get("weight"), (int, float)):
+        facts.append(("multiplied with the visual hull", f"weight {report['hull_clip']['weight']:g}: what no silhouette allows taken out"))
+    if isinstance((report.get("silhouette_fill") or {}).get("voxels"), int):
+        facts.append(("filled to explain every silhouette", f"{report['silhouette_fill']['voxels']} voxels raised"))
     facts.append(("grid", f"{placement.resolution}³, {int(occupied.sum())} voxels at p ≥ {threshold:g}"))
     calibrated = route.startswith("calibrated")
     reason = report.get("fallback_reason") or (None if calibrated else report.get("pose_reason"))

@@ -277,6 +277,21 @@ def test_report_says_why_the_route_was_taken():
         build_report_html(report, [], np.zeros((4, 4, 5)), DEFAULT_GRID)
 
 
+def test_report_lists_the_calibrated_models_silhouette_steps():
+    """hull_blend, hull_clip and silhouette_fill of report.json are facts of the page."""
+    from p2v.grid import DEFAULT_GRID
+    from p2v.report import build_report_html
+
+    prob = np.zeros((32, 32, 32), np.float32)
+    prob[10:20, 10:20, 10:20] = 0.8
+    report = {"route": "calibrated", "hull_blend": {"weight": 0.1, "level": 0.25}, "hull_clip": {"weight": 0.3}, "silhouette_fill": {"voxels": 17}}
+    text = build_report_html(report, [np.zeros((40, 40, 4), np.uint8)], prob, DEFAULT_GRID)
+    assert "averaged with the visual hull</th><td>weight 0.1" in text
+    assert "multiplied with the visual hull</th><td>weight 0.3" in text
+    assert "filled to explain every silhouette</th><td>17 voxels raised" in text
+    assert "filled to explain" not in build_report_html({"route": "calibrated"}, [np.zeros((40, 40, 4), np.uint8)], prob, DEFAULT_GRID)
+
+
 def test_compare_picks_best_median_worst():
     from p2v.report import PredictionStore, select_objects
 
