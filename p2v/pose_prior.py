@@ -44,6 +44,9 @@ COLMAP_MIN_COHERENCE = 0.95
 # category objects at 8 views although the shape prior's gave the better reconstruction).
 AUTO_KEEP_SCORE = COLMAP_MIN_COHERENCE
 AUTO_MARGIN = 0.01
+# With fewer views than this the check cannot rank cameras (two silhouettes are as coherent under
+# many wrong cameras as under the true ones: docs/poses.md) and the preferred order decides.
+AUTO_CHECK_MIN_VIEWS = 3
 
 
 def input_intrinsics(size: int = 224) -> torch.Tensor:
@@ -331,7 +334,10 @@ def choose_by_check(
     preference (COLMAP, the shape prior, coherence: the first two are the more accurate where
     they work); the first whose score reaches ``keep_at`` is chosen (its cameras explain the
     silhouettes: a source's own measure cannot outbid it there), else the first whose score is
-    within ``margin`` of the best.
+    within ``margin`` of the best. With fewer than :data:`AUTO_CHECK_MIN_VIEWS` views the scores
+    are reported but the first candidate is chosen: two silhouettes cannot tell right cameras
+    from wrong ones (coherence's own 2-view poses fail on every set, and scored higher than the
+    shape prior's on a category object whose reconstruction they cost 0.4 IoU).
 
     Returns:
         ``(index of the chosen candidate, reasons, report {name: check})``.
@@ -353,7 +359,10 @@ def choose_by_check(
     best = max(scores)
     listed = ", ".join(f"{n} {sc:.3f}" for (n, _, _), sc in zip(candidates, scores))
     explains = [i for i, sc in enumerate(scores) if keep_at is not None and sc >= keep_at]
-    if explains:
+    if len(masks) < AUTO_CHECK_MIN_VIEWS:
+        pick = 0
+        rule = f"with {len(masks)} views the check cannot rank cameras: the preferred order"
+    elif explains:
         pick = explains[0]
         rule = f"the first in the preferred order that reaches {keep_at:g}"
     else:

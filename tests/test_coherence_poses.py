@@ -193,6 +193,10 @@ def test_the_image_check_prefers_the_shape_prior_unless_coherence_explains_the_i
     assert report["coherence"]["score"] > report["shape"]["score"] + AUTO_MARGIN and report["shape"]["score"] >= AUTO_KEEP_SCORE
     assert pick == 0 and "reaches" in reasons[0]
     assert choose_by_check([("shape", near, keep), ("coherence", cams, keep)], masks, keep_at=None)[0] == 1
+    # Two views: the scores are reported, the preferred order decides.
+    two = [0, 2]
+    pick, reasons, report = choose_by_check([("shape", off[torch.tensor(two)], [0, 1]), ("coherence", cams[torch.tensor(two)], [0, 1])], masks[torch.tensor(two)])
+    assert pick == 0 and "cannot rank" in reasons[0] and set(report) == {"shape", "coherence"}
 
 
 def test_auto_poses_with_colmap_and_the_shape_prior_failing_come_from_coherence(checkpoints, monkeypatch, tmp_path):
