@@ -18,6 +18,10 @@ LSM's unprojection), and the per-view samples are combined into
 A voxel that projects outside an image, or lies behind its camera, counts as outside that
 silhouette: the views are assumed to show the whole object (object-centred captures).
 
+:func:`silhouette_fill` is the other half of the hull's condition, for a reconstruction: every
+silhouette pixel's ray must pass through an occupied voxel; where one does not, the voxel on it
+the reconstruction finds likeliest is raised.
+
 Shapes follow the calibrated route: views folded into the batch, ``(B·V, …)``, view-major
 inside a sample (index ``b * V + v``).
 """
@@ -269,7 +273,6 @@ def visual_hull(masks: Tensor, cameras: Cameras, centers: Tensor, threshold: flo
         footprint=footprint,
     )
     return grids.occupancy(threshold)[0]
-
 
 
 def silhouette_fill(

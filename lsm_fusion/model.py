@@ -130,11 +130,11 @@ class LSMConfig:
         silhouette_fill: with masks: per view count, whether the output is made to explain every
             silhouette, the very last step (:func:`calib.hull.silhouette_fill`): on each ray of a
             silhouette pixel that passes through no voxel at :data:`FILL_THRESHOLD` or above, the
-            likeliest voxel inside the touching hull is raised to :data:`FILL_VALUE`. The other half
-            of the hull's condition (``hull_clip`` takes out what no silhouette allows; this puts
-            in what every silhouette demands): thin parts the network misses but the silhouettes
-            show. ``()`` (the default): never. An inference choice, with ``hull_clip`` by
-            ``scripts/bench_prior_gate.py``.
+            likeliest voxel inside the hull (the touching one with ``hull_footprint``) is raised to
+            :data:`FILL_VALUE`. The other half of the hull's condition (``hull_clip`` takes out
+            what no silhouette allows; this puts in what every silhouette demands): thin parts the
+            network misses but the silhouettes show. ``()`` (the default): never. An inference
+            choice, with ``hull_clip`` by ``scripts/bench_prior_gate.py``.
         prior_views: the prior is Pix2Vox++'s reconstruction from at most this many of the views,
             evenly spaced in their order (:func:`p2v.routes.prior_view_indices`; 0: all of them),
             where it is computed for this model alone (``p2v eval``, the benchmarks). Pix2Vox++

@@ -96,11 +96,11 @@ def measure(
                 p = prior(batch["images"][:, :v], model.config.prior_views)
                 if final is not None:
                     chosen = _with_config(model, final, *args, masks=masks, prior=p).volume.float()
-                    touching = carve(masks.float(), *[batch[k][:, :v].float() for k in ("K", "R", "t", "image_size")], grid_centers(batch["grid_translate"].float(), batch["grid_scale"].float(), res), footprint=model.config.hull_footprint).hull
-                    clip = [float(iou(chosen * (1 - c + c * touching), gt, thresholds=(0.3,))[0, 0]) for c in CLIP_GRID]
-                    # the same, then made to explain every silhouette (LSMConfig.silhouette_fill)
                     cams_f = [batch[k][:, :v].float() for k in ("K", "R", "t", "image_size")]
                     centers_f = grid_centers(batch["grid_translate"].float(), batch["grid_scale"].float(), res)
+                    touching = carve(masks.float(), *cams_f, centers_f, footprint=model.config.hull_footprint).hull
+                    clip = [float(iou(chosen * (1 - c + c * touching), gt, thresholds=(0.3,))[0, 0]) for c in CLIP_GRID]
+                    # the same, then made to explain every silhouette (LSMConfig.silhouette_fill)
                     clip_fill = [
                         float(iou(silhouette_fill(chosen * (1 - c + c * touching), touching, masks, *cams_f, centers_f, threshold=FILL_THRESHOLD, value=FILL_VALUE)[0], gt, thresholds=(0.3,))[0, 0])
                         for c in CLIP_GRID
