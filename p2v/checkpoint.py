@@ -127,6 +127,10 @@ def load_checkpoint(stem: str | os.PathLike, map_location: str | torch.device = 
         # Activation ranges measured on these weights (scripts/calibrate_int8.py): the int8
         # encoder of the fast path is built from them without a calibration pass.
         model.encoder.int8_scales = {k: list(v) for k, v in int8["scales"].items()}
+    fusion8 = meta.get("int8_fusion")
+    if fusion8 and hasattr(model, "fusion"):
+        # the same for the multi-scale context fusion's 3-D convolutions (p2v.models.quantized.Int8FusionScore)
+        model.fusion.int8_ranges = {k: [list(r) for r in v] for k, v in fusion8["ranges"].items()}
     return model.to(map_location).eval(), meta
 
 

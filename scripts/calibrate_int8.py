@@ -1,11 +1,12 @@
-"""Measure the int8 encoder's activation ranges of a checkpoint (either route) and store them in it.
+"""Measure the int8 encoder's (and Pix2Vox++'s fusion's) activation ranges of a checkpoint and store them in it.
 
 Static int8 quantization (:mod:`p2v.models.quantized`) needs the range of every activation
 of the image encoder. This measures them once, on the bundled example's views or on
 ``--data ROOT[:SPLIT]`` (its first views), and writes them into the checkpoint's JSON under
 ``"int8_encoder"`` (the weights file is not touched), so that the fast path builds the int8
 encoder without a calibration pass. It then reports, on the same images, how far the int8
-features are from the float ones.
+features are from the float ones. For Pix2Vox++ with the multi-scale context fusion, the same
+for the fusion's 3-D convolutions (``"int8_fusion"``, on the decoder's contexts of the same views).
 
     python scripts/calibrate_int8.py --checkpoint p2v/weights/pix2voxpp-F-32
     python scripts/calibrate_int8.py --route calibrated   # the bundled LSM-Ctx-Fusion's ResNet stem
@@ -70,9 +71,35 @@ def main(argv: list[str] | None = None) -> int:
     json_path = _paths(stem)[1]
     data = json.loads(json_path.read_text())
     data["int8_encoder"] = {"calibration": source, "relative_error": round(err, 5), "scales": scales}
-    write_json(json_path, data)
     print(f"{json_path.name}: int8 encoder calibrated on {source}; feature error {100 * err:.2f} % (relative L2)")
+    fusion = _fusion_ranges(net, images)
+    if fusion is not None:
+        data["int8_fusion"] = {"calibration": source, **fusion}
+        print(f"{json_path.name}: int8 fusion calibrated on {source}; score error {100 * fusion['relative_error']:.2f} % (relative L2)")
+    write_json(json_path, data)
     return 0
+
+
+def _fusion_ranges(net, images):
+    """Pix2Vox++'s multi-scale context fusion: the activation ranges of its int8 form
+    (:class:`p2v.models.quantized.Int8FusionScore`) on the decoder's contexts of ``images``, and the
+    scores' relative error there; None for a model without one."""
+    import torch
+
+    from p2v.models import quantized as Q
+    from p2v.models.inference import FastMultiScaleContextFusion, inference_model
+
+    if not hasattr(net, "encode_decode"):
+        return None
+    fast = inference_model(net, "cpu", bf16="fp32")  # float throughout: the contexts and scores int8 is measured against
+    if not isinstance(getattr(fast, "fusion", None), FastMultiScaleContextFusion):
+        return None
+    with torch.inference_mode():
+        _, context = fast.encode_decode(images[:, :3])
+        ranges = Q.fusion_ranges(fast.fusion, context)
+        ref = fast.fusion.score(context)
+        out = Q.Int8FusionScore(fast.fusion, ranges)(context)
+    return {"relative_error": round(float((out - ref).norm() / ref.norm()), 5), "ranges": ranges}
 
 
 if __name__ == "__main__":

@@ -81,6 +81,35 @@ def test_bundled_checkpoint_carries_its_scales_and_the_fast_path_uses_them(bundl
     assert float(((p >= 0.3) == (q >= 0.3)).float().mean()) > 0.995
 
 
+def test_int8_fusion_scores_as_the_float_one_and_the_fast_path_uses_its_stored_ranges(bundled, monkeypatch):
+    """The bundled Pix2Vox++/F stores its fusion's int8 ranges (scripts/calibrate_int8.py); the int8
+    scoring network is within 5 % of the float one on the example's contexts, leaves the global
+    quantized engine as it was, and the fast path uses it where int8 is chosen (AVX2), not with fp32."""
+    from p2v.models.inference import FastMultiScaleContextFusion, inference_model
+
+    ranges = bundled.fusion.int8_ranges
+    assert len(ranges["inputs"]) == len(ranges["outputs"]) == 5
+    monkeypatch.setenv("P2V_PRECISION", "fp32")
+    exact = inference_model(bundled, "cpu")
+    assert isinstance(exact.fusion, FastMultiScaleContextFusion) and exact.fusion.int8 is None
+    x = Q.example_images(2).reshape(3, 2, 3, 224, 224)  # three objects, two views each
+    with torch.inference_mode():
+        _, context = exact.encode_decode(x.flatten(0, 1))
+        engine = torch.backends.quantized.engine
+        score8 = Q.Int8FusionScore(exact.fusion, ranges)
+        assert torch.backends.quantized.engine == engine
+        ref, out = exact.fusion.score(context), score8(context)
+    assert out.shape == ref.shape and float((out - ref).norm() / ref.norm()) < 0.05
+    with pytest.raises(ValueError, match="do not fit"):
+        Q.Int8FusionScore(exact.fusion, {"inputs": ranges["inputs"][1:], "outputs": ranges["outputs"]})
+    monkeypatch.setenv("P2V_PRECISION", "int8")
+    fast = inference_model(bundled, "cpu")
+    assert fast.p2v_inference["int8_fusion"] and isinstance(fast.fusion.int8, Q.Int8FusionScore)
+    with torch.inference_mode():
+        p, q = fast(x).volume, exact(x).volume
+    assert float(((p >= 0.3) == (q >= 0.3)).float().mean()) > 0.995
+
+
 def test_int8_is_chosen_per_cpu_kind_and_by_precision(monkeypatch):
     monkeypatch.delenv("P2V_PRECISION", raising=False)
     monkeypatch.setenv("P2V_CPU_KIND", "avx2")
@@ -158,6 +187,8 @@ def test_calibrate_script_writes_the_scales_into_the_checkpoint(tmp_path, capsys
     assert script.main(["--checkpoint", str(stem), "--views", "2"]) == 0
     stored = json.loads(stem.with_suffix(".json").read_text())["int8_encoder"]
     assert len(stored["scales"]) == 18 and stored["relative_error"] < 0.05 and "6 views" in stored["calibration"]
+    fusion = json.loads(stem.with_suffix(".json").read_text())["int8_fusion"]
+    assert len(fusion["ranges"]["inputs"]) == len(fusion["ranges"]["outputs"]) == 5 and fusion["relative_error"] < 0.05
     assert script.main(["--checkpoint", str(tmp_path / "missing")]) == 2
     lsm = tmp_path / "lsm-ctx-fusion-32"
     for suffix in (".json", ".safetensors"):

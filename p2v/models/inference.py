@@ -240,6 +240,7 @@ class FastMultiScaleContextFusion(_ScoredFusion):
         self.merged = nn.ModuleList(merged)
         w_last = shares[-1] if padded else F.pad(shares[-1], (0, 0, 0, 0, 0, 0, 0, 1))
         self.last = _conv3d_from(w_last, _bias(score_conv), score_conv)
+        self.int8: nn.Module | None = None  # the scoring network in int8 (use_int8_fusion), where set
 
     def forward(self, context: Tensor, values: Tensor, views: int) -> tuple[Tensor, Tensor]:
         """As the original; with one view the softmax over views is exactly 1, so the scoring
@@ -251,6 +252,8 @@ class FastMultiScaleContextFusion(_ScoredFusion):
         return fused, values.new_ones(values.shape[0], 1, 1, *values.shape[2:])
 
     def score(self, context: Tensor) -> Tensor:
+        if self.int8 is not None:
+            return self.int8(context)
         if self.channel_block > 1:
             return self._score_padded(context)
         h, slope = self.hidden, self.negative_slope
@@ -590,6 +593,8 @@ def inference_model(
     )
     if use_int8(device, bf16) and (requested_precision(bf16) == "int8" or has_int8_scales(model)):
         use_int8_encoder(fast, model)  # "auto": only a checkpoint with stored ranges (a calibration pass would cost more than it saves)
+    if use_int8(device, bf16) and getattr(getattr(model, "fusion", None), "int8_ranges", None) is not None:
+        use_int8_fusion(fast, model.fusion.int8_ranges)
     model.train(was_training)
     return fast
 
@@ -624,6 +629,20 @@ def use_int8_encoder(fast: nn.Module, model: nn.Module) -> bool:
         if isinstance(m, GemmConvTranspose3d):
             m.to_int8()
             getattr(fast, PREPARED)["int8_decoder_gemm"] = True
+    return True
+
+
+def use_int8_fusion(fast: nn.Module, ranges: dict) -> bool:
+    """Run the scoring network of ``fast``'s multi-scale context fusion in int8
+    (:class:`p2v.models.quantized.Int8FusionScore`, from the activation ranges a checkpoint stores:
+    ``scripts/calibrate_int8.py``); False, and nothing changed, where ``fast`` has no such fusion."""
+    fusion = getattr(fast, "fusion", None)
+    if not isinstance(fusion, FastMultiScaleContextFusion):
+        return False
+    from p2v.models.quantized import Int8FusionScore
+
+    fusion.int8 = Int8FusionScore(fusion, ranges)
+    getattr(fast, PREPARED)["int8_fusion"] = True
     return True
 
 
@@ -730,5 +749,6 @@ __all__ = [
     "has_int8_scales",
     "use_gemm_conv_transpose",
     "use_int8_encoder",
+    "use_int8_fusion",
     "use_mkldnn_conv3d",
 ]

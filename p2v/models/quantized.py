@@ -226,6 +226,109 @@ def int8_encoder(encoder: nn.Module, scales: dict[str, list[float]] | None = Non
     return Int8Encoder(q.eval(), int(encoder.out_channels), upsample=isinstance(encoder, ResNetStem))
 
 
+# ----------------------------------------------------------------------------- the fusion
+
+FUSION_ENGINE = "onednn"  # packs the fusion's 3-D convolutions: oneDNN's int8 kernels are ~2x its fp32 ones there, fbgemm's 4x slower
+
+
+def _fusion_convs(fusion: nn.Module) -> list[tuple[Tensor, Tensor]]:
+    """The (weight, bias) of each convolution of a :class:`~p2v.models.inference.FastMultiScaleContextFusion`
+    as its int8 form runs them: the first ``C -> h``, the merged ``h -> h + 1`` (hidden channels and
+    the score share), the last ``h -> 1``; zero filters and zero-weight share inputs cut away."""
+    h = fusion.hidden
+    first = fusion.first
+    out = [(first.weight.detach().float()[:h].contiguous(), first.bias.detach().float()[:h])]
+    for conv in fusion.merged:
+        out.append((conv.weight.detach().float()[: h + 1, :h].contiguous(), conv.bias.detach().float()[: h + 1]))
+    out.append((fusion.last.weight.detach().float()[:, :h].contiguous(), fusion.last.bias.detach().float()))
+    return out
+
+
+def _fusion_pipeline(fusion: nn.Module, context: Tensor, conv) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+    """The scoring network of the int8 form with ``conv(k, x)`` for its k-th convolution: the scores,
+    and each convolution's input and raw output."""
+    h, slope = fusion.hidden, fusion.negative_slope
+    ins, outs = [context], []
+    y = conv(0, context)
+    outs.append(y)
+    x = F.leaky_relu(y, slope)
+    total = None
+    for k in range(1, 1 + len(fusion.merged)):
+        ins.append(x)
+        y = conv(k, x)
+        outs.append(y)
+        x = F.leaky_relu(y[:, :h].contiguous(memory_format=torch.channels_last_3d), slope)
+        total = y[:, h : h + 1] if total is None else total + y[:, h : h + 1]
+    ins.append(x)
+    y = conv(len(fusion.merged) + 1, x)
+    outs.append(y)
+    return F.leaky_relu(total + y, fusion.score_slope), ins, outs
+
+
+@torch.no_grad()
+def fusion_ranges(fusion: nn.Module, contexts: Tensor) -> dict[str, list[list[float]]]:
+    """``{"inputs": [[min, max], …], "outputs": …}`` of each convolution of the int8 form of
+    ``fusion`` (a :class:`~p2v.models.inference.FastMultiScaleContextFusion`) on ``contexts``
+    ``(N, C, R, R, R)`` (the decoder's, views folded), measured in float."""
+    weights = _fusion_convs(fusion)
+    lo_hi = lambda ts: [[float(min(t.min() for t in col)), float(max(t.max() for t in col))] for col in ts]  # noqa: E731
+    ins, outs = [[] for _ in weights], [[] for _ in weights]
+    for chunk in contexts.float().split(8):
+        chunk = chunk.contiguous(memory_format=torch.channels_last_3d)
+        _, i, o = _fusion_pipeline(fusion, chunk, lambda k, x: F.conv3d(x, *weights[k], padding=1))
+        for k in range(len(weights)):
+            ins[k].append(i[k])
+            outs[k].append(o[k])
+    return {"inputs": lo_hi(ins), "outputs": lo_hi(outs)}
+
+
+def _affine(lo: float, hi: float) -> tuple[float, int]:
+    """quint8 ``(scale, zero_point)`` covering ``[lo, hi]`` (and 0)."""
+    lo, hi = min(lo, 0.0), max(hi, 0.0)
+    scale = max(hi - lo, 1e-8) / 255.0
+    return scale, int(round(-lo / scale))
+
+
+class Int8FusionScore(nn.Module):
+    """The scoring network of a :class:`~p2v.models.inference.FastMultiScaleContextFusion` with its
+    3-D convolutions in int8 (oneDNN's kernels; weights per output channel, activations per tensor
+    from :func:`fusion_ranges`); each convolution's input is quantized and its output dequantized,
+    the Leaky ReLUs and the score shares stay in float. Float contexts in, float scores out."""
+
+    def __init__(self, fusion: nn.Module, ranges: dict[str, list[list[float]]]):
+        super().__init__()
+        import torch.ao.nn.quantized as nnq
+
+        weights = _fusion_convs(fusion)
+        if len(ranges.get("inputs", ())) != len(weights) or len(ranges.get("outputs", ())) != len(weights):
+            raise ValueError(f"int8 fusion ranges do not fit this fusion ({len(weights)} convolutions)")
+        self.fusion = [fusion]  # not a submodule: the float form stays where it is
+        self.inputs = [_affine(*r) for r in ranges["inputs"]]
+        engine = torch.backends.quantized.engine
+        torch.backends.quantized.engine = FUSION_ENGINE  # packed weights keep the engine they were packed with
+        try:
+            convs = []
+            for (w, b), out_range in zip(weights, ranges["outputs"]):
+                scale = (w.abs().amax(dim=(1, 2, 3, 4)) / 127.0).clamp_min(1e-12)
+                qw = torch.quantize_per_channel(w, scale.double(), torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
+                q = nnq.Conv3d(w.shape[1], w.shape[0], 3, padding=1)
+                q.set_weight_bias(qw, b)
+                q.scale, q.zero_point = _affine(*out_range)
+                convs.append(q)
+        finally:
+            torch.backends.quantized.engine = engine
+        self.convs = nn.ModuleList(convs)
+
+    def _conv(self, k: int, x: Tensor) -> Tensor:
+        scale, zero_point = self.inputs[k]
+        q = torch.quantize_per_tensor(x.float().contiguous(memory_format=torch.channels_last_3d), scale, zero_point, torch.quint8)
+        return self.convs[k](q).dequantize()
+
+    def forward(self, context: Tensor) -> Tensor:
+        with _quiet():
+            return _fusion_pipeline(self.fusion[0], context, self._conv)[0]
+
+
 def example_images(views: int = 8, channels: int = 3) -> Tensor:
     """``(N, channels, 224, 224)``: the bundled example objects' first ``views`` views, preprocessed as for
     inference; ``channels=4``: with the silhouette after RGB, as the calibrated route's encoder takes it
