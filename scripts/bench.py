@@ -157,10 +157,21 @@ def prepare_fast(model: nn.Module, use_bf16: bool, device: torch.device, **overr
     # the int8 encoder where this CPU's row takes it (the bundled Pix2Vox++/F carries its ranges; the random
     # weights here are calibrated on the example's views)
     int8 = overrides.pop("int8", use_int8(device) and not use_bf16)
+    int8_fusion = overrides.pop("int8_fusion", use_int8(device) and not use_bf16)
     kw.update(overrides)
     fast = prepare_for_inference(copy.deepcopy(model), **kw)
     if int8:
         use_int8_encoder(fast, model)
+    if int8_fusion and hasattr(fast, "encode_decode"):
+        # Pix2Vox++'s fusion in int8 too, its ranges measured on the example's views (the bundled
+        # checkpoint stores them: scripts/calibrate_int8.py)
+        from p2v.models import quantized as Q
+        from p2v.models.inference import FastMultiScaleContextFusion, use_int8_fusion
+
+        if isinstance(getattr(fast, "fusion", None), FastMultiScaleContextFusion):
+            with torch.inference_mode():
+                _, context = fast.encode_decode(Q.example_images(2).to(device))
+            use_int8_fusion(fast, Q.fusion_ranges(fast.fusion, context))
     return fast
 
 
@@ -258,7 +269,8 @@ def ablation(views: list[int], repeats: int, use_bf16: bool, device: torch.devic
     Per view count, interleaved: the parts of the fast path (encoder, decoder, fusion on the
     decoder's outputs) and the whole fast path as the commands build it (``fast``) and with
     one choice changed: the fusion's channel padding, channels-last of the 2-D or of the
-    3-D convolutions, the int8 encoder, bf16 (1 view only: where it does not pay it is slow).
+    3-D convolutions, the int8 encoder, the int8 fusion, bf16 (1 view only: where it does not
+    pay it is slow).
     """
     from p2v.cpu import choices
     from p2v.models import build_model
@@ -275,6 +287,8 @@ def ablation(views: list[int], repeats: int, use_bf16: bool, device: torch.devic
     variants[f"channels_last_3d_{not cl[1]}"] = prepare_fast(model, use_bf16, device, channels_last=(cl[0], not cl[1]))
     int8 = bool(getattr(variants["fast"], PREPARED, {}).get("int8_encoder"))
     variants[f"int8_encoder_{not int8}"] = prepare_fast(model, use_bf16, device, int8=not int8)
+    int8_fusion = bool(getattr(variants["fast"], PREPARED, {}).get("int8_fusion"))
+    variants[f"int8_fusion_{not int8_fusion}"] = prepare_fast(model, use_bf16, device, int8_fusion=not int8_fusion)
     bf16_variant = prepare_fast(model, not use_bf16, device)
     fast = variants["fast"]
     out: dict[str, Any] = {"choices": row.to_dict()}

@@ -1,4 +1,4 @@
-"""Int8 image encoders: Pix2Vox++'s encoder (and the calibrated route's ResNet stem) in 8-bit integers, for CPUs where int8 pays and bf16 does not.
+"""Int8 image encoders (Pix2Vox++'s encoder, the calibrated route's ResNet stem) and Pix2Vox++'s fusion in 8-bit integers, for CPUs where int8 pays and bf16 does not.
 
 On an AVX2 CPU without AVX-512/AMX, bf16 is emulated (6× slower than fp32 in inference) and
 the fp32 fast path is bound by the encoder's FLOPs (docs/performance.md). fbgemm's int8
@@ -29,6 +29,13 @@ with no calibration pass. The fast path uses int8 only for a checkpoint that car
 (a calibration pass, 0.7 s, would pay only after about a hundred views), unless int8 is forced
 (``P2V_PRECISION=int8``): then a checkpoint without them is calibrated on the bundled
 example's views (:func:`example_images`, two per object) when first built.
+
+Pix2Vox++'s multi-scale context fusion has an int8 form too (:class:`Int8FusionScore`): its
+scoring network's 3-D convolutions on 9-channel 32³ grids, packed for oneDNN's int8 kernels
+(fbgemm's are 4× slower than oneDNN's fp32 ones there, oneDNN's int8 ones about 2× faster),
+each input quantized and each output dequantized, the activations and the score shares in
+float; ranges from :func:`fusion_ranges`, stored under ``"int8_fusion"`` by the same script and
+used wherever the int8 encoder is (IoU@0.3 within 0.0006 of fp32 on 128 objects at 1–8 views).
 
 Eager-mode quantization (``torch.ao.quantization.prepare`` / ``convert``) on an explicit
 quantizable copy: FX graph mode would trace the model through ``torch._dynamo``, whose import
