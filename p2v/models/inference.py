@@ -635,11 +635,13 @@ def use_int8_encoder(fast: nn.Module, model: nn.Module) -> bool:
 def use_int8_fusion(fast: nn.Module, ranges: dict) -> bool:
     """Run the scoring network of ``fast``'s multi-scale context fusion in int8
     (:class:`p2v.models.quantized.Int8FusionScore`, from the activation ranges a checkpoint stores:
-    ``scripts/calibrate_int8.py``); False, and nothing changed, where ``fast`` has no such fusion."""
+    ``scripts/calibrate_int8.py``); False, and nothing changed, where ``fast`` has no such fusion or
+    this PyTorch has no oneDNN quantized engine."""
+    from p2v.models.quantized import FUSION_ENGINE, Int8FusionScore
+
     fusion = getattr(fast, "fusion", None)
-    if not isinstance(fusion, FastMultiScaleContextFusion):
+    if not isinstance(fusion, FastMultiScaleContextFusion) or FUSION_ENGINE not in torch.backends.quantized.supported_engines:
         return False
-    from p2v.models.quantized import Int8FusionScore
 
     fusion.int8 = Int8FusionScore(fusion, ranges)
     getattr(fast, PREPARED)["int8_fusion"] = True
