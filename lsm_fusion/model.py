@@ -447,19 +447,17 @@ class LSMFusionNet(nn.Module):
                 b, v = images.shape[:2]
                 hull_q = carved.reshape(b, v, *carved.shape[1:]).prod(dim=1).to(volume.dtype)
                 volume = torch.where(hull_blended.view(-1, 1, 1, 1), (1.0 - wh) * volume + wh * hull_q, volume)
-        wc = cfg.hull_clip_weight(images.shape[1])
-        if wc > 0 and samples is not None:
+        wc = cfg.hull_clip_weight(images.shape[1]) if samples is not None else 0.0
+        fill = cfg.fills(images.shape[1]) and samples is not None
+        if (wc > 0 or fill) and hull is None:  # the product of the main samples (hull_input computed it already)
             b, v = images.shape[:2]
-            h = hull if hull is not None else samples.reshape(b, v, *samples.shape[1:]).prod(dim=1)
-            volume = volume * (1.0 - wc + wc * h.to(volume.dtype))
-        else:
-            wc = 0.0
+            hull = samples.reshape(b, v, *samples.shape[1:]).prod(dim=1)
+        if wc > 0:
+            volume = volume * (1.0 - wc + wc * hull.to(volume.dtype))
         filled = None
-        if cfg.fills(images.shape[1]) and samples is not None:
-            b, v = images.shape[:2]
-            h = hull if hull is not None else samples.reshape(b, v, *samples.shape[1:]).prod(dim=1)
+        if fill:
             centers = grid_centers(grid_translate.to(torch.float32), grid_scale.to(torch.float32), cfg.resolution)
-            volume, filled = silhouette_fill(volume, h, masks, K, R, t, image_size, centers, threshold=FILL_THRESHOLD, value=FILL_VALUE)
+            volume, filled = silhouette_fill(volume, hull, masks, K, R, t, image_size, centers, threshold=FILL_THRESHOLD, value=FILL_VALUE)
         if wc > 0 or filled is not None or any(m is not None and bool(m.any()) for m in (blended, hull_blended)):
             logits = torch.logit(volume.float(), eps=1e-6).to(logits.dtype)  # the averaged output's logits
         return LSMOutput(

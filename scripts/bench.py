@@ -169,9 +169,7 @@ def prepare_fast(model: nn.Module, use_bf16: bool, device: torch.device, **overr
         from p2v.models.inference import FastMultiScaleContextFusion, use_int8_fusion
 
         if isinstance(getattr(fast, "fusion", None), FastMultiScaleContextFusion):
-            with torch.inference_mode():
-                _, context = fast.encode_decode(Q.example_images(2).to(device))
-            use_int8_fusion(fast, Q.fusion_ranges(fast.fusion, context))
+            use_int8_fusion(fast, Q.calibrate_fusion(fast, Q.example_images(2).to(device)))
     return fast
 
 

@@ -38,8 +38,8 @@ def _inputs(views: int):
     return images, masks, cams
 
 
-def _objects(spec: str, views: int) -> list[tuple]:
-    """The model inputs of every object of data set ``ROOT[:SPLIT]`` at ``views`` views (fixed, the first ones)."""
+def _objects(spec: str, views: int) -> tuple[str, list[tuple]]:
+    """The name of data set ``ROOT[:SPLIT]`` and the model inputs of every object of it at ``views`` views (fixed, the first ones)."""
     from torch.utils.data import DataLoader
 
     from p2v.data.augment import Preprocess
@@ -48,7 +48,7 @@ def _objects(spec: str, views: int) -> list[tuple]:
     root, _, split = spec.partition(":") if ":" in spec and not Path(spec).exists() else (spec, "", "")
     ds = R2N2Dataset(root, split=split or "test", n_views=views, resolution=32, preprocess=Preprocess(train=False), random_views=False)
     keys = ("images", "masks", "K", "R", "t", "image_size", "grid_translate", "grid_scale")
-    return [tuple(b[k].float() for k in keys) for b in DataLoader(ds, batch_size=1, collate_fn=collate)]
+    return Path(root).name, [tuple(b[k].float() for k in keys) for b in DataLoader(ds, batch_size=1, collate_fn=collate)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         nets[label] = (inference_model(model), meta)
     times: dict[str, dict[int, list[float]]] = {label: {v: [] for v in args.views} for label in nets}
 
-    objects = _objects(args.data, max(args.views)) if args.data else None
+    data_name, objects = _objects(args.data, max(args.views)) if args.data else ("", None)
     turn = {"k": 0}
 
     def inputs(v: int) -> tuple:
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             prior_times[v].append(time.perf_counter() - t0)
     result = {
         "machine": describe(),
-        "views": f"the first views of the objects of {Path(args.data.rpartition(':')[0] if ':' in args.data else args.data).name} ({len(objects)}), one per repeat" if objects else "synthetic (noise images, box silhouettes)",
+        "views": f"the first views of the objects of {data_name} ({len(objects)}), one per repeat" if objects else "synthetic (noise images, box silhouettes)",
         "note": "median seconds per object over repeats, checkpoints interleaved; includes the hull and the Pix2Vox++ prior (from LSMConfig.prior_views of the views) where the checkpoint takes them; prior_ms_per_object: Pix2Vox++ on all views",
         "models": {
             label: {

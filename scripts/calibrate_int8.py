@@ -94,9 +94,9 @@ def _fusion_ranges(net, images):
     fast = inference_model(net, "cpu", bf16="fp32")  # float throughout: the contexts and scores int8 is measured against
     if not isinstance(getattr(fast, "fusion", None), FastMultiScaleContextFusion):
         return None
+    ranges = Q.calibrate_fusion(fast, images[:, :3])
     with torch.inference_mode():
         _, context = fast.encode_decode(images[:, :3])
-        ranges = Q.fusion_ranges(fast.fusion, context)
         ref = fast.fusion.score(context)
         out = Q.Int8FusionScore(fast.fusion, ranges)(context)
     return {"relative_error": round(float((out - ref).norm() / ref.norm()), 5), "ranges": ranges}

@@ -251,25 +251,30 @@ def _fusion_convs(fusion: nn.Module) -> list[tuple[Tensor, Tensor]]:
     return out
 
 
-def _fusion_pipeline(fusion: nn.Module, context: Tensor, conv) -> tuple[Tensor, list[Tensor], list[Tensor]]:
-    """The scoring network of the int8 form with ``conv(k, x)`` for its k-th convolution: the scores,
-    and each convolution's input and raw output."""
-    h, slope = fusion.hidden, fusion.negative_slope
+def _fusion_shape(fusion: nn.Module) -> tuple[int, int, float, float]:
+    """``(hidden channels, merged convolutions, hidden slope, score slope)`` of a fast fusion: what its scoring network's pipeline needs."""
+    return fusion.hidden, len(fusion.merged), fusion.negative_slope, fusion.score_slope
+
+
+def _fusion_pipeline(shape: tuple[int, int, float, float], context: Tensor, conv) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+    """The scoring network of the int8 form (:func:`_fusion_shape`) with ``conv(k, x)`` for its k-th
+    convolution: the scores, and each convolution's input and raw output."""
+    h, merged, slope, score_slope = shape
     ins, outs = [context], []
     y = conv(0, context)
     outs.append(y)
     x = F.leaky_relu(y, slope)
     total = None
-    for k in range(1, 1 + len(fusion.merged)):
+    for k in range(1, 1 + merged):
         ins.append(x)
         y = conv(k, x)
         outs.append(y)
         x = F.leaky_relu(y[:, :h].contiguous(memory_format=torch.channels_last_3d), slope)
         total = y[:, h : h + 1] if total is None else total + y[:, h : h + 1]
     ins.append(x)
-    y = conv(len(fusion.merged) + 1, x)
+    y = conv(merged + 1, x)
     outs.append(y)
-    return F.leaky_relu(total + y, fusion.score_slope), ins, outs
+    return F.leaky_relu(total + y, score_slope), ins, outs
 
 
 @torch.no_grad()
@@ -282,11 +287,19 @@ def fusion_ranges(fusion: nn.Module, contexts: Tensor) -> dict[str, list[list[fl
     ins, outs = [[] for _ in weights], [[] for _ in weights]
     for chunk in contexts.float().split(8):
         chunk = chunk.contiguous(memory_format=torch.channels_last_3d)
-        _, i, o = _fusion_pipeline(fusion, chunk, lambda k, x: F.conv3d(x, *weights[k], padding=1))
+        _, i, o = _fusion_pipeline(_fusion_shape(fusion), chunk, lambda k, x: F.conv3d(x, *weights[k], padding=1))
         for k in range(len(weights)):
             ins[k].append(i[k])
             outs[k].append(o[k])
     return {"inputs": lo_hi(ins), "outputs": lo_hi(outs)}
+
+
+@torch.no_grad()
+def calibrate_fusion(fast: nn.Module, images: Tensor) -> dict[str, list[list[float]]]:
+    """:func:`fusion_ranges` of a prepared Pix2Vox++ ``fast`` on the decoder's contexts of ``images`` ``(N, 3, H, W)``."""
+    with torch.inference_mode():
+        _, context = fast.encode_decode(images)
+        return fusion_ranges(fast.fusion, context)
 
 
 def _affine(lo: float, hi: float) -> tuple[float, int]:
@@ -309,7 +322,7 @@ class Int8FusionScore(nn.Module):
         weights = _fusion_convs(fusion)
         if len(ranges.get("inputs", ())) != len(weights) or len(ranges.get("outputs", ())) != len(weights):
             raise ValueError(f"int8 fusion ranges do not fit this fusion ({len(weights)} convolutions)")
-        self.fusion = [fusion]  # not a submodule: the float form stays where it is
+        self.shape = _fusion_shape(fusion)
         self.inputs = [_affine(*r) for r in ranges["inputs"]]
         engine = torch.backends.quantized.engine
         torch.backends.quantized.engine = FUSION_ENGINE  # packed weights keep the engine they were packed with
@@ -333,7 +346,7 @@ class Int8FusionScore(nn.Module):
 
     def forward(self, context: Tensor) -> Tensor:
         with _quiet():
-            return _fusion_pipeline(self.fusion[0], context, self._conv)[0]
+            return _fusion_pipeline(self.shape, context, self._conv)[0]
 
 
 def example_images(views: int = 8, channels: int = 3) -> Tensor:
