@@ -131,6 +131,10 @@ def load_checkpoint(stem: str | os.PathLike, map_location: str | torch.device = 
     if fusion8 and hasattr(model, "fusion"):
         # the same for the multi-scale context fusion's 3-D convolutions (p2v.models.quantized.Int8FusionScore)
         model.fusion.int8_ranges = {k: [list(r) for r in v] for k, v in fusion8["ranges"].items()}
+    conv8 = meta.get("int8_conv3d")
+    if conv8:
+        # and for the calibrated route's per-view block and 3-D U-Net (p2v.models.quantized.Int8Conv3d)
+        model.int8_conv3d_ranges = {k: [list(r) for r in v] for k, v in conv8["ranges"].items()}
     return model.to(map_location).eval(), meta
 
 

@@ -170,6 +170,17 @@ def prepare_fast(model: nn.Module, use_bf16: bool, device: torch.device, **overr
 
         if isinstance(getattr(fast, "fusion", None), FastMultiScaleContextFusion):
             use_int8_fusion(fast, Q.calibrate_fusion(fast, Q.example_images(2).to(device)))
+    elif int8_fusion and hasattr(fast, "unet3d"):
+        # the calibrated route's fusion and 3³ convolutions (per-view block, 3-D U-Net) in int8, as the
+        # bundled checkpoint has them; these random weights' ranges measured on the benchmark's own inputs
+        from p2v.models import quantized as Q
+        from p2v.models.inference import use_int8_conv3d, use_int8_fusion
+
+        keys = ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")
+        ranges = Q.calibrated_ranges(fast, [dict(zip(keys, lsm_inputs(v, device))) for v in (1, 2, 4, 8)])
+        use_int8_conv3d(fast, ranges["conv3d"])
+        if ranges["fusion"] is not None:
+            use_int8_fusion(fast, ranges["fusion"])
     return fast
 
 

@@ -77,18 +77,18 @@ def main() -> None:
         "curve": meta.get("curve", []),
         "best_val_iou": meta.get("best_val_iou"),
     }
-    from p2v.models import quantized
-
-    if quantized.has_int8_form(getattr(model, "encoder", None)):
-        # the int8 encoder's activation ranges for these weights (scripts/calibrate_int8.py); the
-        # calibrated route's encoder takes the silhouettes too
-        model.encoder.__dict__.pop("int8_scales", None)
-        images = quantized.example_images(8, quantized.input_channels(model.encoder))
-        out["int8_encoder"] = {"calibration": "the bundled example objects, 24 views", "scales": quantized.calibrate(model.encoder, images)}
     stem = WEIGHTS_DIR / BUNDLED[args.route]
     save_checkpoint(stem, model, out, dtype=torch.float16)
     size = stem.with_suffix(".safetensors").stat().st_size
     print(f"wrote {stem}.safetensors ({size / 1e6:.1f} MB) and {stem}.json")
+    from p2v.models import quantized
+
+    if quantized.has_int8_form(getattr(model, "encoder", None)):
+        # the int8 forms' activation ranges for the weights as shipped (fp16): the encoder's, and the
+        # fusion's / the calibrated route's 3-D convolutions' (scripts/calibrate_int8.py)
+        import calibrate_int8
+
+        calibrate_int8.main(["--checkpoint", str(stem), "--route", args.route])
 
 
 if __name__ == "__main__":

@@ -7,6 +7,9 @@ of the image encoder. This measures them once, on the bundled example's views or
 encoder without a calibration pass. It then reports, on the same images, how far the int8
 features are from the float ones. For Pix2Vox++ with the multi-scale context fusion, the same
 for the fusion's 3-D convolutions (``"int8_fusion"``, on the decoder's contexts of the same views).
+For the calibrated route, the per-view block's and the 3-D U-Net's 3³ convolutions
+(``"int8_conv3d"``) and its fusion's (``"int8_fusion"``), measured by running the whole model on
+the same objects with their cameras, masks and prior at 1, 2, 4 and 8 views.
 
     python scripts/calibrate_int8.py --checkpoint p2v/weights/pix2voxpp-F-32
     python scripts/calibrate_int8.py --route calibrated   # the bundled LSM-Ctx-Fusion's ResNet stem
@@ -72,6 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     data = json.loads(json_path.read_text())
     data["int8_encoder"] = {"calibration": source, "relative_error": round(err, 5), "scales": scales}
     print(f"{json_path.name}: int8 encoder calibrated on {source}; feature error {100 * err:.2f} % (relative L2)")
+    if args.route == "calibrated" or meta.get("route") == "calibrated":
+        grid = _calibrated_ranges(net, args.data or str(Q.CALIBRATION_ROOT), args.views, args.max_objects)
+        data["int8_conv3d"] = {"calibration": grid["source"], "agreement": grid["agreement"], "ranges": grid["conv3d"]}
+        print(f"{json_path.name}: int8 3-D convolutions calibrated on {grid['source']}; occupancy at 0.3 agrees with float on {100 * grid['agreement']:.2f} % of voxels")
+        if grid["fusion"] is not None:
+            data["int8_fusion"] = {"calibration": grid["source"], "ranges": grid["fusion"]}
     fusion = _fusion_ranges(net, images)
     if fusion is not None:
         data["int8_fusion"] = {"calibration": source, **fusion}
@@ -100,6 +109,53 @@ def _fusion_ranges(net, images):
         ref = fast.fusion.score(context)
         out = Q.Int8FusionScore(fast.fusion, ranges)(context)
     return {"relative_error": round(float((out - ref).norm() / ref.norm()), 5), "ranges": ranges}
+
+
+def _calibrated_ranges(net, spec: str, views: int, max_objects: int) -> dict:
+    """The calibrated route's 3-D convolutions and fusion: their int8 ranges
+    (:func:`p2v.models.quantized.calibrated_ranges`) over the objects of ``spec`` (``ROOT[:SPLIT]``)
+    with their cameras, masks and (where the model takes it) the uncalibrated prior, at 1, 2, 4, …
+    up to ``views`` views; and the share of voxels whose occupancy at 0.3 the int8 form gives as
+    the float one does there."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from p2v.data.augment import Preprocess
+    from p2v.data.r2n2 import R2N2Dataset, collate
+    from p2v.models import quantized as Q
+    from p2v.models.inference import inference_model, use_int8_conv3d, use_int8_fusion
+    from p2v.routes import UncalibratedPrior
+
+    root, _, split = spec.rpartition(":") if ":" in spec and not Path(spec).exists() else (spec, "", "test")
+    counts = sorted({v for v in (1, 2, 4, 8) if v <= views} | {views})
+    cfg = net.config
+    prior = UncalibratedPrior() if cfg.prior_input else None
+    keys = ("images", "masks", "K", "R", "t", "image_size", "grid_translate", "grid_scale")
+    batches = []
+    for v in counts:
+        ds = R2N2Dataset(root, split=split, n_views=v, resolution=cfg.resolution, preprocess=Preprocess(train=False), random_views=False)
+        for i, b in enumerate(DataLoader(ds, batch_size=1, collate_fn=collate)):
+            if i >= max_objects:
+                break
+            batch = {k: b[k].float() for k in keys}
+            if prior is not None:
+                batch["prior"] = prior(batch["images"], cfg.prior_views)
+            batches.append(batch)
+    fast = inference_model(net, "cpu", bf16="fp32")
+    ranges = Q.calibrated_ranges(fast, batches)
+    q = inference_model(net, "cpu", bf16="fp32")
+    use_int8_conv3d(q, ranges["conv3d"])
+    if ranges["fusion"] is not None:
+        use_int8_fusion(q, ranges["fusion"])
+    agree = []
+    with torch.inference_mode():
+        for b in batches:
+            args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+            p, r = (m(*args, masks=b["masks"], prior=b.get("prior")).volume for m in (q, fast))
+            agree.append(float(((p >= 0.3) == (r >= 0.3)).float().mean()))
+    objects = len(batches) // len(counts)
+    source = f"{Path(root).name}:{split}, {objects} objects at {'/'.join(map(str, counts))} views"
+    return {**ranges, "source": source, "agreement": round(sum(agree) / len(agree), 5)}
 
 
 if __name__ == "__main__":

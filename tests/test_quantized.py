@@ -162,9 +162,41 @@ def test_bundled_calibrated_checkpoint_carries_its_scales_and_stays_within_noise
     exact = inference_model(net, "cpu", bf16="fp32")
     b = collate([R2N2Dataset(Q.CALIBRATION_ROOT, split="test", n_views=8, preprocess=Preprocess(train=False), random_views=False)[0]])
     args = [b[k] for k in ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")]
+    assert fast.p2v_inference["int8_conv3d"] and fast.p2v_inference["int8_fusion"]
+    assert sum(isinstance(m, Q.Int8Conv3d) for m in fast.modules()) == len(net.int8_conv3d_ranges) == 12
+    assert not any(isinstance(m, Q.Int8Conv3d) for m in exact.modules()) and exact.fusion.int8 is None
     with torch.inference_mode():
         p, q = (m(*args, masks=b["masks"]).volume for m in (fast, exact))
     assert float(((p >= 0.3) == (q >= 0.3)).float().mean()) > 0.99
+
+
+def test_int8_conv3d_computes_the_float_convolution_up_to_quantization():
+    """A 3³ convolution (stride 1 and 2) in oneDNN's int8: within 3 % of the float one over the measured
+    ranges, channels-last float out; ranges are the inputs' and raw outputs' extremes; a name the
+    model lacks is refused."""
+    from p2v.models.inference import MkldnnConv3d
+
+    torch.manual_seed(0)
+    for stride in (1, 2):
+        conv = MkldnnConv3d(12, 16, 3, stride=stride, padding=1).eval()
+        x = torch.randn(2, 12, 16, 16, 16).contiguous(memory_format=torch.channels_last_3d)
+        model = torch.nn.Sequential(torch.nn.Sequential(conv))
+        ranges = Q.conv3d_ranges(model, ["0.0"], lambda: model(x))
+        with torch.no_grad():
+            ref = conv(x)
+        assert ranges["0.0"] == [[float(x.min()), float(x.max())], [float(ref.min()), float(ref.max())]]
+        engine = torch.backends.quantized.engine
+        q = Q.Int8Conv3d(conv, *ranges["0.0"])
+        assert torch.backends.quantized.engine == engine
+        with torch.inference_mode():
+            out = q(x)
+        assert out.shape == ref.shape and out.dtype == torch.float32
+        # 7-bit input codes: 2.3 % here; 8-bit ones saturate AVX2's int16 pair sums (8.9 %)
+        assert float((out - ref).norm() / ref.norm()) < 0.03
+    with pytest.raises(ValueError, match="never ran"):
+        Q.conv3d_ranges(model, ["0.0"], lambda: None)
+    with pytest.raises(ValueError, match="lacks"):
+        Q.use_int8_conv3d(model, {"unet3d.down.9.0.0": [[0.0, 1.0], [0.0, 1.0]]})
 
 
 def _script(name: str):
@@ -194,7 +226,10 @@ def test_calibrate_script_writes_the_scales_into_the_checkpoint(tmp_path, capsys
     for suffix in (".json", ".safetensors"):
         shutil.copy(ROOT / "p2v" / "weights" / f"lsm-ctx-fusion-32{suffix}", lsm.with_suffix(suffix))
     assert script.main(["--checkpoint", str(lsm), "--route", "calibrated", "--views", "2"]) == 0
-    stored = json.loads(lsm.with_suffix(".json").read_text())["int8_encoder"]
-    assert len(stored["scales"]) == 9 and stored["relative_error"] < 0.08
+    stored = json.loads(lsm.with_suffix(".json").read_text())
+    assert len(stored["int8_encoder"]["scales"]) == 9 and stored["int8_encoder"]["relative_error"] < 0.08
+    # the 3-D convolutions and the fusion, measured on the example objects at 1 and 2 views with their cameras
+    assert len(stored["int8_conv3d"]["ranges"]) == 12 and stored["int8_conv3d"]["agreement"] > 0.99
+    assert "1/2 views" in stored["int8_conv3d"]["calibration"] and len(stored["int8_fusion"]["ranges"]["inputs"]) == 5
     err = capsys.readouterr().err
     assert err.startswith("error:") and "Traceback" not in err

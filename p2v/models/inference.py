@@ -595,6 +595,8 @@ def inference_model(
         use_int8_encoder(fast, model)  # "auto": only a checkpoint with stored ranges (a calibration pass would cost more than it saves)
     if use_int8(device, bf16) and getattr(getattr(model, "fusion", None), "int8_ranges", None) is not None:
         use_int8_fusion(fast, model.fusion.int8_ranges)
+    if use_int8(device, bf16) and getattr(model, "int8_conv3d_ranges", None) is not None:
+        use_int8_conv3d(fast, model.int8_conv3d_ranges)
     model.train(was_training)
     return fast
 
@@ -645,6 +647,20 @@ def use_int8_fusion(fast: nn.Module, ranges: dict) -> bool:
 
     fusion.int8 = Int8FusionScore(fusion, ranges)
     getattr(fast, PREPARED)["int8_fusion"] = True
+    return True
+
+
+def use_int8_conv3d(fast: nn.Module, ranges: dict) -> bool:
+    """Run the calibrated route's 3³ convolutions (per-view block, 3-D U-Net) of ``fast`` in int8
+    (:class:`p2v.models.quantized.Int8Conv3d`, from the ranges a checkpoint stores:
+    ``scripts/calibrate_int8.py --route calibrated``); False, and nothing changed, where this PyTorch
+    has no oneDNN quantized engine."""
+    from p2v.models import quantized as Q
+
+    if Q.FUSION_ENGINE not in torch.backends.quantized.supported_engines:
+        return False
+    Q.use_int8_conv3d(fast, ranges)
+    getattr(fast, PREPARED)["int8_conv3d"] = True
     return True
 
 
@@ -751,6 +767,7 @@ __all__ = [
     "has_int8_scales",
     "use_gemm_conv_transpose",
     "use_int8_encoder",
+    "use_int8_conv3d",
     "use_int8_fusion",
     "use_mkldnn_conv3d",
 ]

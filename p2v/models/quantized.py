@@ -1,4 +1,4 @@
-"""Int8 image encoders (Pix2Vox++'s encoder, the calibrated route's ResNet stem) and Pix2Vox++'s fusion in 8-bit integers, for CPUs where int8 pays and bf16 does not.
+"""Int8 image encoders (Pix2Vox++'s encoder, the calibrated route's ResNet stem), the fusions and the calibrated route's 3-D convolutions in 8-bit integers, for CPUs where int8 pays and bf16 does not.
 
 On an AVX2 CPU without AVX-512/AMX, bf16 is emulated (6× slower than fp32 in inference) and
 the fp32 fast path is bound by the encoder's FLOPs (docs/performance.md). fbgemm's int8
@@ -36,6 +36,14 @@ scoring network's 3-D convolutions on 9-channel 32³ grids, packed for oneDNN's 
 each input quantized and each output dequantized, the activations and the score shares in
 float; ranges from :func:`fusion_ranges`, stored under ``"int8_fusion"`` by the same script and
 used wherever the int8 encoder is (IoU@0.3 within 0.0006 of fp32 on 128 objects at 1–8 views).
+
+The calibrated route's 3³ convolutions (its per-view block and 3-D U-Net: 16–64 channels at
+32³–8³) run the same way (:class:`Int8Conv3d`, oneDNN, BatchNorm folded, inputs in 7-bit codes so
+that AVX2's int16 pair sums cannot saturate), and its multi-scale context fusion as
+:class:`Int8FusionScore`; ranges from :func:`calibrated_ranges` (the whole model run on the
+example objects with their cameras at 1/2/4/8 views), stored under ``"int8_conv3d"`` and
+``"int8_fusion"``. 49 → 40 ms at 1 view and 279 → 215 ms at 8 (2 AVX2 cores), IoU@0.3 within
+0.0025 of fp32 on 168 objects (categories, held-out categories, knots) at 1/2/4/8 views.
 
 Eager-mode quantization (``torch.ao.quantization.prepare`` / ``convert``) on an explicit
 quantizable copy: FX graph mode would trace the model through ``torch._dynamo``, whose import
@@ -302,10 +310,10 @@ def calibrate_fusion(fast: nn.Module, images: Tensor) -> dict[str, list[list[flo
         return fusion_ranges(fast.fusion, context)
 
 
-def _affine(lo: float, hi: float) -> tuple[float, int]:
-    """quint8 ``(scale, zero_point)`` covering ``[lo, hi]`` (and 0)."""
+def _affine(lo: float, hi: float, levels: int = 255) -> tuple[float, int]:
+    """quint8 ``(scale, zero_point)`` covering ``[lo, hi]`` (and 0) with the codes ``0 … levels``."""
     lo, hi = min(lo, 0.0), max(hi, 0.0)
-    scale = max(hi - lo, 1e-8) / 255.0
+    scale = max(hi - lo, 1e-8) / levels
     return scale, int(round(-lo / scale))
 
 
@@ -347,6 +355,130 @@ class Int8FusionScore(nn.Module):
     def forward(self, context: Tensor) -> Tensor:
         with _quiet():
             return _fusion_pipeline(self.shape, context, self._conv)[0]
+
+
+# ----------------------------------------------------------------------------- 3-D convolutions
+
+CONV3D_PARTS = ("view_block", "unet3d")  # the calibrated route's per-view block and 3-D U-Net
+# Input codes 0 … 127: oneDNN's int8 kernels on AVX2 without VNNI multiply u8 by s8 in pairs into
+# int16 (vpmaddubsw), which saturates once two products pass 32767; with 7-bit inputs it cannot
+# (a 3³ convolution of Gaussian inputs: 8.9 % error with 8-bit codes, 2.3 % with 7-bit, 1.1 % simulated in float).
+CONV3D_INPUT_LEVELS = 127
+
+
+def int8_conv3d_names(fast: nn.Module, parts: tuple[str, ...] = CONV3D_PARTS) -> list[str]:
+    """The names of the 3³ convolutions under ``parts`` of a prepared model (``MkldnnConv3d``, BatchNorm
+    folded): those :func:`use_int8_conv3d` runs in int8. The 1³ ones (the U-Net's upsampling and head,
+    the hull's skip to the logits) stay in float."""
+    from p2v.models.inference import MkldnnConv3d
+
+    return [
+        name
+        for name, m in fast.named_modules()
+        if isinstance(m, MkldnnConv3d) and tuple(m.kernel_size) == (3, 3, 3) and name.split(".")[0] in parts and m.groups == 1
+    ]
+
+
+@torch.no_grad()
+def conv3d_ranges(fast: nn.Module, names: list[str], run) -> dict[str, list[list[float]]]:
+    """``{name: [[input min, max], [output min, max]]}`` of each named convolution of ``fast`` over the
+    forward passes ``run()`` makes (float, the output before its activation)."""
+    stats: dict[str, list[list[float]]] = {}
+
+    def hook(name: str):
+        def record(module: nn.Module, args: tuple, out: Tensor) -> None:
+            r = stats.setdefault(name, [[float("inf"), float("-inf")], [float("inf"), float("-inf")]])
+            for lo_hi, t in zip(r, (args[0], out)):
+                lo_hi[0] = min(lo_hi[0], float(t.min()))
+                lo_hi[1] = max(lo_hi[1], float(t.max()))
+
+        return record
+
+    handles = [fast.get_submodule(n).register_forward_hook(hook(n)) for n in names]
+    try:
+        run()
+    finally:
+        for h in handles:
+            h.remove()
+    missing = [n for n in names if n not in stats]
+    if missing:
+        raise ValueError(f"the calibration passes never ran {missing[:2]}")
+    return stats
+
+
+class Int8Conv3d(nn.Module):
+    """A float 3-D convolution (BatchNorm folded) run by oneDNN's int8 kernels: the input quantized
+    per tensor over its measured range, the weights per output channel (symmetric), the output
+    dequantized from its measured range. Float in, float out (channels-last)."""
+
+    def __init__(self, conv: nn.Conv3d, input_range: list[float], output_range: list[float]):
+        super().__init__()
+        import torch.ao.nn.quantized as nnq
+
+        w = conv.weight.detach().float().contiguous()
+        b = conv.bias.detach().float() if conv.bias is not None else None
+        self.input_affine = _affine(*input_range, levels=CONV3D_INPUT_LEVELS)
+        engine = torch.backends.quantized.engine
+        torch.backends.quantized.engine = FUSION_ENGINE  # packed weights keep the engine they were packed with
+        try:
+            scale = (w.abs().amax(dim=(1, 2, 3, 4)) / 127.0).clamp_min(1e-12)
+            qw = torch.quantize_per_channel(w, scale.double(), torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
+            q = nnq.Conv3d(
+                conv.in_channels, conv.out_channels, tuple(conv.kernel_size), stride=tuple(conv.stride), padding=tuple(conv.padding), dilation=tuple(conv.dilation)
+            )
+            q.set_weight_bias(qw, b)
+            q.scale, q.zero_point = _affine(*output_range)
+        finally:
+            torch.backends.quantized.engine = engine
+        self.conv = q
+
+    def forward(self, x: Tensor) -> Tensor:
+        scale, zero_point = self.input_affine
+        with _quiet():
+            q = torch.quantize_per_tensor(x.float().contiguous(memory_format=torch.channels_last_3d), scale, zero_point, torch.quint8)
+            return self.conv(q).dequantize()
+
+
+def use_int8_conv3d(fast: nn.Module, ranges: dict[str, list[list[float]]]) -> int:
+    """Replace each convolution of a prepared model named in ``ranges`` (:func:`conv3d_ranges`) by its
+    :class:`Int8Conv3d`; returns how many. A name the model lacks is a ValueError (ranges of other weights)."""
+    names = set(int8_conv3d_names(fast))
+    unknown = sorted(set(ranges) - names)
+    if unknown:
+        raise ValueError(f"int8 3-D convolution ranges name convolutions this model lacks: {unknown[:2]}")
+    for name, (input_range, output_range) in ranges.items():
+        parent, _, child = name.rpartition(".")
+        owner = fast.get_submodule(parent) if parent else fast
+        setattr(owner, child, Int8Conv3d(owner.get_submodule(child), input_range, output_range))
+    return len(ranges)
+
+
+@torch.no_grad()
+def calibrated_ranges(fast: nn.Module, batches: list[dict[str, Tensor]]) -> dict[str, dict]:
+    """The int8 ranges of a prepared float calibrated model (:class:`~lsm_fusion.LSMFusionNet`): its 3³
+    convolutions' (:func:`conv3d_ranges`) and, for a multi-scale context fusion, its scoring network's
+    (:func:`fusion_ranges`, on the per-view grids of the batches with more than one view), over
+    ``batches`` (dicts with ``images``, ``K``, ``R``, ``t``, ``image_size``, ``grid_translate``,
+    ``grid_scale``, optionally ``masks`` and ``prior``). Returns ``{"conv3d": …, "fusion": … or None}``."""
+    from p2v.models.inference import FastMultiScaleContextFusion
+
+    keys = ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")
+    contexts: list[Tensor] = []
+    fusion = getattr(fast, "fusion", None)
+    mctx = isinstance(fusion, FastMultiScaleContextFusion)
+    handle = fusion.register_forward_pre_hook(lambda m, a: contexts.append(a[0].float().clone()) if a[2] > 1 else None) if mctx else None
+
+    def run() -> None:
+        with torch.inference_mode():
+            for b in batches:
+                fast(*(b[k] for k in keys), masks=b.get("masks"), prior=b.get("prior"))
+
+    try:
+        conv3d = conv3d_ranges(fast, int8_conv3d_names(fast), run)
+    finally:
+        if handle is not None:
+            handle.remove()
+    return {"conv3d": conv3d, "fusion": fusion_ranges(fusion, torch.cat(contexts)) if contexts else None}
 
 
 def example_images(views: int = 8, channels: int = 3) -> Tensor:
