@@ -38,3 +38,42 @@ def checkpoints(tmp_path_factory) -> dict[str, Path]:
     lsm = LSMFusionNet(LSMConfig(encoder="resnet", fusion="mctx", grid_channels=8, unet3d_channels=(8, 16, 32), hull_input=True, prior_input=True, hull_footprint=True))
     save_checkpoint(d / "lsm", lsm, {"route": "calibrated", "model_config": lsm.config.to_dict()})
     return {"uncalibrated": d / "p2v", "calibrated": d / "lsm"}
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory) -> Path:
+    """A small rendered set (cabinets and cars, 6 views) for the trainer's tests; built once per file."""
+    from p2v.synth.command import render_dataset
+    from p2v.synth.presets import RenderConfig
+
+    root = tmp_path_factory.mktemp("tiny")
+    cfg = RenderConfig(synsets=("02933112", "02958343"), objects_per_category=7, views=6, size=137, hr_size=0, voxels=(32,), seed=3)
+    render_dataset(root, cfg, workers=1, progress=False)
+    return root
+
+
+def _train_config(root: Path, out: Path, **kw):
+    """A two-stage TrainConfig of Pix2Vox++/F on ``root`` (``kw`` overrides)."""
+    from p2v.models import ModelConfig
+    from p2v.train import Stage, TrainConfig
+
+    base = dict(
+        data=str(root),
+        out=str(out),
+        route="uncalibrated",
+        model=ModelConfig(variant="F", resolution=32, fusion="mctx", refiner=False).to_dict(),
+        stages=[Stage("single-view", 2, 1, False, False, 1e-3, None), Stage("multi-view", 1, 3, True, True, 1e-3, None)],
+        batch_size=4,
+        workers=0,
+        seed=1,
+        bf16=False,
+        cache_images=True,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.fixture
+def train_config():
+    """:func:`_train_config`: ``train_config(root, out, **overrides)``."""
+    return _train_config

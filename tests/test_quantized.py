@@ -181,7 +181,7 @@ def test_int8_conv3d_computes_the_float_convolution_up_to_quantization():
         conv = MkldnnConv3d(12, 16, 3, stride=stride, padding=1).eval()
         x = torch.randn(2, 12, 16, 16, 16).contiguous(memory_format=torch.channels_last_3d)
         model = torch.nn.Sequential(torch.nn.Sequential(conv))
-        ranges = Q.conv3d_ranges(model, ["0.0"], lambda: model(x))
+        ranges = Q.conv3d_ranges(model, ["0.0"], lambda model=model, x=x: model(x))
         with torch.no_grad():
             ref = conv(x)
         assert ranges["0.0"] == [[float(x.min()), float(x.max())], [float(ref.min()), float(ref.max())]]
