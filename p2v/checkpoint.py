@@ -131,6 +131,10 @@ def load_checkpoint(stem: str | os.PathLike, map_location: str | torch.device = 
     if fusion8 and hasattr(model, "fusion"):
         # the same for the multi-scale context fusion's 3-D convolutions (p2v.models.quantized.Int8FusionScore)
         model.fusion.int8_ranges = {k: [list(r) for r in v] for k, v in fusion8["ranges"].items()}
+    deconv8 = meta.get("int8_decoder")
+    if deconv8:
+        # and for Pix2Vox++'s decoder's transposed convolutions (p2v.models.quantized.Int8ConvTranspose3d)
+        model.int8_decoder_ranges = {k: [list(r) for r in v] for k, v in deconv8["ranges"].items()}
     conv8 = meta.get("int8_conv3d")
     if conv8:
         # and for the calibrated route's per-view block and 3-D U-Net (p2v.models.quantized.Int8Conv3d)

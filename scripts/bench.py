@@ -162,6 +162,13 @@ def prepare_fast(model: nn.Module, use_bf16: bool, device: torch.device, **overr
     fast = prepare_for_inference(copy.deepcopy(model), **kw)
     if int8:
         use_int8_encoder(fast, model)
+        if hasattr(fast, "encode_decode"):
+            # and the decoder's transposed convolutions, their ranges measured on the example's views
+            from p2v.models import quantized as Q
+            from p2v.models.inference import use_int8_decoder
+
+            if Q.int8_decoder_names(fast):
+                use_int8_decoder(fast, Q.decoder_ranges(fast, Q.example_images(2).to(device)))
     if int8_fusion and hasattr(fast, "encode_decode"):
         # Pix2Vox++'s fusion in int8 too, its ranges measured on the example's views (the bundled
         # checkpoint stores them: scripts/calibrate_int8.py)

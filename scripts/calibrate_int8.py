@@ -6,7 +6,8 @@ of the image encoder. This measures them once, on the bundled example's views or
 ``"int8_encoder"`` (the weights file is not touched), so that the fast path builds the int8
 encoder without a calibration pass. It then reports, on the same images, how far the int8
 features are from the float ones. For Pix2Vox++ with the multi-scale context fusion, the same
-for the fusion's 3-D convolutions (``"int8_fusion"``, on the decoder's contexts of the same views).
+for the fusion's 3-D convolutions (``"int8_fusion"``, on the decoder's contexts of the same views)
+and the decoder's transposed convolutions (``"int8_decoder"``).
 For the calibrated route, the per-view block's and the 3-D U-Net's 3³ convolutions
 (``"int8_conv3d"``) and its fusion's (``"int8_fusion"``), measured by running the whole model on
 the same objects with their cameras, masks and prior at 1, 2, 4 and 8 views.
@@ -81,6 +82,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{json_path.name}: int8 3-D convolutions calibrated on {grid['source']}; occupancy at 0.3 agrees with float on {100 * grid['agreement']:.2f} % of voxels")
         if grid["fusion"] is not None:
             data["int8_fusion"] = {"calibration": grid["source"], "ranges": grid["fusion"]}
+    decoder = _decoder_ranges(net, images)
+    if decoder is not None:
+        data["int8_decoder"] = {"calibration": source, **decoder}
+        print(f"{json_path.name}: int8 decoder calibrated on {source}; context error {100 * decoder['relative_error']:.2f} % (relative L2)")
     fusion = _fusion_ranges(net, images)
     if fusion is not None:
         data["int8_fusion"] = {"calibration": source, **fusion}
@@ -108,6 +113,28 @@ def _fusion_ranges(net, images):
         _, context = fast.encode_decode(images[:, :3])
         ref = fast.fusion.score(context)
         out = Q.Int8FusionScore(fast.fusion, ranges)(context)
+    return {"relative_error": round(float((out - ref).norm() / ref.norm()), 5), "ranges": ranges}
+
+
+def _decoder_ranges(net, images):
+    """Pix2Vox++'s decoder: the ranges of its transposed convolutions' int8 form
+    (:class:`p2v.models.quantized.Int8ConvTranspose3d`) on ``images``, and the contexts' relative
+    error there; None for a model without one."""
+    import torch
+
+    from p2v.models import quantized as Q
+    from p2v.models.inference import inference_model, use_int8_decoder
+
+    if not hasattr(net, "encode_decode"):
+        return None
+    fast = inference_model(net, "cpu", bf16="fp32")
+    if not Q.int8_decoder_names(fast):
+        return None
+    ranges = Q.decoder_ranges(fast, images[:, :3])
+    q = inference_model(net, "cpu", bf16="fp32")
+    use_int8_decoder(q, ranges)
+    with torch.inference_mode():
+        ref, out = fast.encode_decode(images[:, :3])[1], q.encode_decode(images[:, :3])[1]
     return {"relative_error": round(float((out - ref).norm() / ref.norm()), 5), "ranges": ranges}
 
 

@@ -219,6 +219,8 @@ def test_calibrate_script_writes_the_scales_into_the_checkpoint(tmp_path, capsys
     assert script.main(["--checkpoint", str(stem), "--views", "2"]) == 0
     stored = json.loads(stem.with_suffix(".json").read_text())["int8_encoder"]
     assert len(stored["scales"]) == 18 and stored["relative_error"] < 0.05 and "6 views" in stored["calibration"]
+    decoder = json.loads(stem.with_suffix(".json").read_text())["int8_decoder"]
+    assert len(decoder["ranges"]) == 3 and decoder["relative_error"] < 0.05
     fusion = json.loads(stem.with_suffix(".json").read_text())["int8_fusion"]
     assert len(fusion["ranges"]["inputs"]) == len(fusion["ranges"]["outputs"]) == 5 and fusion["relative_error"] < 0.05
     assert script.main(["--checkpoint", str(tmp_path / "missing")]) == 2
@@ -233,3 +235,38 @@ def test_calibrate_script_writes_the_scales_into_the_checkpoint(tmp_path, capsys
     assert "1/2 views" in stored["int8_conv3d"]["calibration"] and len(stored["int8_fusion"]["ranges"]["inputs"]) == 5
     err = capsys.readouterr().err
     assert err.startswith("error:") and "Traceback" not in err
+
+
+def test_int8_transposed_convolution_is_the_subpixel_convolution(bundled, monkeypatch):
+    """Kernel 4, stride 2, padding 1 as one 2³ convolution to every output parity and an interleave:
+    the same values in float; in int8 within 3 % (the ReLU after it fused into the output range);
+    the bundled Pix2Vox++/F stores its decoder's ranges and the int8 fast path uses them."""
+    from p2v.models.inference import inference_model
+
+    torch.manual_seed(0)
+    for cin, cout, n in ((16, 8, 6), (32, 4, 3)):
+        conv = torch.nn.ConvTranspose3d(cin, cout, 4, stride=2, padding=1).eval()
+        x = torch.relu(torch.randn(2, cin, n, n, n))
+        with torch.no_grad():
+            ref = conv(x)
+            w, b = Q.subpixel_weights(conv)
+            y = torch.nn.functional.conv3d(x, w, b, padding=1)
+            torch.testing.assert_close(Q.interleave_parities(y, cout), ref, atol=1e-5, rtol=1e-5)
+        q = Q.Int8ConvTranspose3d(conv, [0.0, float(x.max())], [float(ref.min()), float(ref.max())], relu=True)
+        with torch.inference_mode():
+            out = q(x)
+        assert out.shape == ref.shape and out.is_contiguous(memory_format=torch.channels_last_3d)
+        assert float(out.min()) >= 0.0 and float((out - ref.relu()).norm() / ref.relu().norm()) < 0.03
+    with pytest.raises(ValueError, match="kernel 4"):
+        Q.Int8ConvTranspose3d(torch.nn.ConvTranspose3d(4, 4, 2, stride=2), [0.0, 1.0], [0.0, 1.0])
+    assert len(bundled.int8_decoder_ranges) == 3
+    monkeypatch.setenv("P2V_PRECISION", "int8")
+    fast = inference_model(bundled, "cpu")
+    assert fast.p2v_inference["int8_decoder"] and sum(isinstance(m, Q.Int8ConvTranspose3d) for m in fast.modules()) == 3
+    monkeypatch.setenv("P2V_PRECISION", "fp32")
+    exact = inference_model(bundled, "cpu")
+    assert not any(isinstance(m, Q.Int8ConvTranspose3d) for m in exact.modules())
+    x = Q.example_images(2).reshape(3, 2, 3, 224, 224)
+    with torch.inference_mode():
+        p, r = fast(x).volume, exact(x).volume
+    assert float(((p >= 0.3) == (r >= 0.3)).float().mean()) > 0.995

@@ -597,6 +597,8 @@ def inference_model(
         use_int8_fusion(fast, model.fusion.int8_ranges)
     if use_int8(device, bf16) and getattr(model, "int8_conv3d_ranges", None) is not None:
         use_int8_conv3d(fast, model.int8_conv3d_ranges)
+    if use_int8(device, bf16) and getattr(model, "int8_decoder_ranges", None) is not None:
+        use_int8_decoder(fast, model.int8_decoder_ranges)
     model.train(was_training)
     return fast
 
@@ -661,6 +663,20 @@ def use_int8_conv3d(fast: nn.Module, ranges: dict) -> bool:
         return False
     Q.use_int8_conv3d(fast, ranges)
     getattr(fast, PREPARED)["int8_conv3d"] = True
+    return True
+
+
+def use_int8_decoder(fast: nn.Module, ranges: dict) -> bool:
+    """Run Pix2Vox++'s decoder's transposed convolutions of ``fast`` in int8
+    (:class:`p2v.models.quantized.Int8ConvTranspose3d`, from the ranges a checkpoint stores:
+    ``scripts/calibrate_int8.py``); False, and nothing changed, where this PyTorch has no oneDNN
+    quantized engine."""
+    from p2v.models import quantized as Q
+
+    if Q.FUSION_ENGINE not in torch.backends.quantized.supported_engines:
+        return False
+    Q.use_int8_decoder(fast, ranges)
+    getattr(fast, PREPARED)["int8_decoder"] = True
     return True
 
 
@@ -768,6 +784,7 @@ __all__ = [
     "use_gemm_conv_transpose",
     "use_int8_encoder",
     "use_int8_conv3d",
+    "use_int8_decoder",
     "use_int8_fusion",
     "use_mkldnn_conv3d",
 ]

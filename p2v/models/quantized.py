@@ -45,6 +45,11 @@ example objects with their cameras at 1/2/4/8 views), stored under ``"int8_conv3
 ``"int8_fusion"``. 49 → 40 ms at 1 view and 279 → 215 ms at 8 (2 AVX2 cores), IoU@0.3 within
 0.0025 of fp32 on 168 objects (categories, held-out categories, knots) at 1/2/4/8 views.
 
+Pix2Vox++'s decoder's transposed convolutions (kernel 4, stride 2) run as :class:`Int8ConvTranspose3d`:
+the equivalent 2³ convolution to every output parity on oneDNN's int8 kernels and one strided
+interleave, inputs in 7-bit codes up to their 99.99th percentile; ranges under ``"int8_decoder"``
+(:func:`decoder_ranges`). 3.5 → 2.2 ms at 1 view, 29 → 17 ms at 8; IoU@0.3 within 0.0003 of fp32.
+
 Eager-mode quantization (``torch.ao.quantization.prepare`` / ``convert``) on an explicit
 quantizable copy: FX graph mode would trace the model through ``torch._dynamo``, whose import
 alone costs more than a second per command.
@@ -380,10 +385,13 @@ def int8_conv3d_names(fast: nn.Module, parts: tuple[str, ...] = CONV3D_PARTS) ->
 
 
 @torch.no_grad()
-def conv3d_ranges(fast: nn.Module, names: list[str], run) -> dict[str, list[list[float]]]:
+def conv3d_ranges(fast: nn.Module, names: list[str], run, input_quantile: float | None = None) -> dict[str, list[list[float]]]:
     """``{name: [[input min, max], [output min, max]]}`` of each named convolution of ``fast`` over the
-    forward passes ``run()`` makes (float, the output before its activation)."""
+    forward passes ``run()`` makes (float, the output before its activation). ``input_quantile``:
+    the inputs' upper end at that quantile instead of their maximum (of every 7th value), for
+    inputs whose largest values are rare outliers (post-ReLU activations): finer codes for the rest."""
     stats: dict[str, list[list[float]]] = {}
+    seen: dict[str, list[Tensor]] = {}
 
     def hook(name: str):
         def record(module: nn.Module, args: tuple, out: Tensor) -> None:
@@ -391,6 +399,8 @@ def conv3d_ranges(fast: nn.Module, names: list[str], run) -> dict[str, list[list
             for lo_hi, t in zip(r, (args[0], out)):
                 lo_hi[0] = min(lo_hi[0], float(t.min()))
                 lo_hi[1] = max(lo_hi[1], float(t.max()))
+            if input_quantile is not None:
+                seen.setdefault(name, []).append(args[0].detach().flatten()[::7].float())
 
         return record
 
@@ -403,6 +413,10 @@ def conv3d_ranges(fast: nn.Module, names: list[str], run) -> dict[str, list[list
     missing = [n for n in names if n not in stats]
     if missing:
         raise ValueError(f"the calibration passes never ran {missing[:2]}")
+    for name, values in seen.items():
+        v = torch.cat(values)
+        v = v[torch.randperm(v.numel(), generator=torch.Generator().manual_seed(0))[: 1 << 24]] if v.numel() > 1 << 24 else v
+        stats[name][0][1] = float(torch.quantile(v, input_quantile))
     return stats
 
 
@@ -450,6 +464,131 @@ def use_int8_conv3d(fast: nn.Module, ranges: dict[str, list[list[float]]]) -> in
         parent, _, child = name.rpartition(".")
         owner = fast.get_submodule(parent) if parent else fast
         setattr(owner, child, Int8Conv3d(owner.get_submodule(child), input_range, output_range))
+    return len(ranges)
+
+
+# ----------------------------------------------------------------------------- the decoder's transposed convolutions
+
+# Transposed 3-D convolution, kernel 4, stride 2, padding 1: output 2m + p (parity p) takes input
+# m - 1 + t (t = 0, 1 over a 2-tap window) with kernel tap _SUBPIXEL_TAPS[p][t].
+_SUBPIXEL_TAPS = ((3, 1), (2, 0))
+
+
+def subpixel_form(conv: nn.ConvTranspose3d) -> bool:
+    """Whether ``conv`` is a transposed 3-D convolution :class:`Int8ConvTranspose3d` can run: kernel 4,
+    stride 2, padding 1 (Pix2Vox++'s decoder layers), no output padding, groups and dilation 1."""
+    return (
+        isinstance(conv, nn.ConvTranspose3d)
+        and tuple(conv.kernel_size) == (4, 4, 4)
+        and tuple(conv.stride) == (2, 2, 2)
+        and tuple(conv.padding) == (1, 1, 1)
+        and not any(conv.output_padding)
+        and conv.groups == 1
+        and tuple(conv.dilation) == (1, 1, 1)
+    )
+
+
+def subpixel_weights(conv: nn.ConvTranspose3d) -> tuple[Tensor, Tensor | None]:
+    """The weights ``(8·C_out, C_in, 2, 2, 2)`` (output channels ordered parity d, h, w, then C_out) and
+    bias of the 2³ convolution over the input padded by one that computes ``conv`` (kernel 4, stride 2,
+    padding 1) for every output parity at once; the same FLOPs up to the padded border."""
+    w = conv.weight.detach().float()  # (C_in, C_out, 4, 4, 4)
+    taps = torch.tensor(_SUBPIXEL_TAPS)
+    blocks = []
+    for pd in (0, 1):
+        for ph in (0, 1):
+            for pw in (0, 1):
+                k = w[:, :, taps[pd]][:, :, :, taps[ph]][:, :, :, :, taps[pw]]  # (C_in, C_out, 2, 2, 2)
+                blocks.append(k.transpose(0, 1))
+    bias = None if conv.bias is None else conv.bias.detach().float().repeat(8)
+    return torch.cat(blocks).contiguous(), bias
+
+
+def interleave_parities(y: Tensor, out_channels: int) -> Tensor:
+    """``(N, 8·C, n + 1, n + 1, n + 1)`` channels-last outputs of :func:`subpixel_weights`' convolution →
+    ``(N, C, 2n, 2n, 2n)`` channels-last: output ``2m + p`` along each axis is window ``m + p`` of parity
+    ``p``, a strided view of ``y`` (linear in m and p) copied once."""
+    y = y.contiguous(memory_format=torch.channels_last_3d)
+    n_, _, d1, h1, w1 = y.shape
+    d, h, w, c = d1 - 1, h1 - 1, w1 - 1, out_channels
+    sn, _, sd, sh, sw = y.stride()  # channels-last: channel stride 1, parity (pd, ph, pw) blocks of c
+    spd, sph, spw = 4 * c, 2 * c, c
+    view = y.as_strided((n_, d, 2, h, 2, w, 2, c), (sn, sd, sd + spd, sh, sh + sph, sw, sw + spw, 1), y.storage_offset())
+    out = torch.empty((n_, 2 * d, 2 * h, 2 * w, c), dtype=y.dtype, device=y.device)
+    out.view(n_, d, 2, h, 2, w, 2, c).copy_(view)
+    return out.permute(0, 4, 1, 2, 3)
+
+
+class Int8ConvTranspose3d(nn.Module):
+    """A transposed 3-D convolution of kernel 4, stride 2, padding 1 (BatchNorm folded) run by oneDNN's
+    int8 kernels as the equivalent 2³ convolution to every output parity at once
+    (:func:`subpixel_weights`) and an interleave (:func:`interleave_parities`). oneDNN's own int8
+    transposed convolution computes wrong values in this PyTorch and fbgemm's is 10× slower than fp32.
+    Inputs in 7-bit codes over their measured range; ``relu``: the ReLU that follows is fused into
+    the output's range (``[0, max]``). Float in, float out (channels-last)."""
+
+    def __init__(self, conv: nn.ConvTranspose3d, input_range: list[float], output_range: list[float], relu: bool = False):
+        super().__init__()
+        import torch.ao.nn.quantized as nnq
+
+        if not subpixel_form(conv):
+            raise ValueError("Int8ConvTranspose3d needs kernel 4, stride 2, padding 1")
+        w, b = subpixel_weights(conv)
+        self.out_channels = conv.out_channels
+        self.input_affine = _affine(*input_range, levels=CONV3D_INPUT_LEVELS)
+        lo, hi = output_range
+        engine = torch.backends.quantized.engine
+        torch.backends.quantized.engine = FUSION_ENGINE
+        try:
+            scale = (w.abs().amax(dim=(1, 2, 3, 4)) / 127.0).clamp_min(1e-12)
+            qw = torch.quantize_per_channel(w, scale.double(), torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
+            q = nnq.Conv3d(w.shape[1], w.shape[0], 2, padding=1)
+            q.set_weight_bias(qw, b)
+            q.scale, q.zero_point = _affine(0.0 if relu else lo, hi)
+        finally:
+            torch.backends.quantized.engine = engine
+        self.conv = q
+
+    def forward(self, x: Tensor) -> Tensor:
+        scale, zero_point = self.input_affine
+        with _quiet():
+            q = torch.quantize_per_tensor(x.float().contiguous(memory_format=torch.channels_last_3d), scale, zero_point, torch.quint8)
+            return interleave_parities(self.conv(q).dequantize(), self.out_channels)
+
+
+# The decoder's inputs (ReLU outputs) in 7-bit codes up to their 99.99th percentile, not their
+# maximum: IoU@0.3 0.6748 / 0.7129 at 1 / 8 views against 0.6746 / 0.7131 in fp32 and 0.6726 / 0.7106
+# with the maximum (78 category objects, seed 7).
+DECODER_INPUT_QUANTILE = 0.9999
+
+
+def int8_decoder_names(fast: nn.Module) -> list[str]:
+    """The transposed convolutions of a prepared Pix2Vox++'s decoder that :func:`use_int8_decoder` runs in int8."""
+    return [name for name, m in fast.named_modules() if name.startswith("decoder.") and type(m) is nn.ConvTranspose3d and subpixel_form(m)]
+
+
+@torch.no_grad()
+def decoder_ranges(fast: nn.Module, images: Tensor) -> dict[str, list[list[float]]]:
+    """:func:`conv3d_ranges` of the decoder's transposed convolutions of a prepared Pix2Vox++ ``fast`` on ``images`` ``(N, 3, H, W)``."""
+    return conv3d_ranges(fast, int8_decoder_names(fast), lambda: [fast.encode_decode(chunk) for chunk in images.split(8)], input_quantile=DECODER_INPUT_QUANTILE)
+
+
+def use_int8_decoder(fast: nn.Module, ranges: dict[str, list[list[float]]]) -> int:
+    """Replace each transposed convolution named in ``ranges`` (:func:`decoder_ranges`) by its
+    :class:`Int8ConvTranspose3d` (the ReLU after it fused into the output range); returns how many."""
+    names = set(int8_decoder_names(fast))
+    unknown = sorted(set(ranges) - names)
+    if unknown:
+        raise ValueError(f"int8 decoder ranges name layers this model lacks: {unknown[:2]}")
+    for name, (input_range, output_range) in ranges.items():
+        parent, _, child = name.rpartition(".")
+        owner = fast.get_submodule(parent)
+        siblings = list(owner.children())
+        index = [n for n, _ in owner.named_children()].index(child)
+        relu = any(isinstance(m, (nn.ReLU,)) for m in siblings[index + 1 : index + 3]) and all(
+            isinstance(m, (nn.ReLU, nn.Identity)) for m in siblings[index + 1 : index + 3]
+        )
+        setattr(owner, child, Int8ConvTranspose3d(owner.get_submodule(child), input_range, output_range, relu=relu))
     return len(ranges)
 
 
