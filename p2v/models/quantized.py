@@ -322,6 +322,30 @@ def _affine(lo: float, hi: float, levels: int = 255) -> tuple[float, int]:
     return scale, int(round(-lo / scale))
 
 
+def _onednn_conv3d(w: Tensor, b: Tensor | None, output_affine: tuple[float, int], stride: int = 1, padding: int = 1) -> nn.Module:
+    """A quantized 3-D convolution packed for oneDNN's int8 kernels: float weights ``w`` per output channel
+    (symmetric int8), ``b`` in float, the output at ``output_affine`` (quint8 ``(scale, zero_point)``)."""
+    import torch.ao.nn.quantized as nnq
+
+    engine = torch.backends.quantized.engine
+    torch.backends.quantized.engine = FUSION_ENGINE  # packed weights keep the engine they were packed with
+    try:
+        w = w.float().contiguous()
+        scale = (w.abs().amax(dim=(1, 2, 3, 4)) / 127.0).clamp_min(1e-12)
+        qw = torch.quantize_per_channel(w, scale.double(), torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
+        q = nnq.Conv3d(w.shape[1], w.shape[0], tuple(w.shape[2:]), stride=stride, padding=padding)
+        q.set_weight_bias(qw, b)
+        q.scale, q.zero_point = output_affine
+    finally:
+        torch.backends.quantized.engine = engine
+    return q
+
+
+def _quantize_cl(x: Tensor, affine: tuple[float, int]) -> Tensor:
+    """``x`` as a channels-last quint8 tensor at ``affine``."""
+    return torch.quantize_per_tensor(x.float().contiguous(memory_format=torch.channels_last_3d), affine[0], affine[1], torch.quint8)
+
+
 class Int8FusionScore(nn.Module):
     """The scoring network of a :class:`~p2v.models.inference.FastMultiScaleContextFusion` with its
     3-D convolutions in int8 (oneDNN's kernels; weights per output channel, activations per tensor
@@ -330,32 +354,15 @@ class Int8FusionScore(nn.Module):
 
     def __init__(self, fusion: nn.Module, ranges: dict[str, list[list[float]]]):
         super().__init__()
-        import torch.ao.nn.quantized as nnq
-
         weights = _fusion_convs(fusion)
         if len(ranges.get("inputs", ())) != len(weights) or len(ranges.get("outputs", ())) != len(weights):
             raise ValueError(f"int8 fusion ranges do not fit this fusion ({len(weights)} convolutions)")
         self.shape = _fusion_shape(fusion)
         self.inputs = [_affine(*r) for r in ranges["inputs"]]
-        engine = torch.backends.quantized.engine
-        torch.backends.quantized.engine = FUSION_ENGINE  # packed weights keep the engine they were packed with
-        try:
-            convs = []
-            for (w, b), out_range in zip(weights, ranges["outputs"]):
-                scale = (w.abs().amax(dim=(1, 2, 3, 4)) / 127.0).clamp_min(1e-12)
-                qw = torch.quantize_per_channel(w, scale.double(), torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
-                q = nnq.Conv3d(w.shape[1], w.shape[0], 3, padding=1)
-                q.set_weight_bias(qw, b)
-                q.scale, q.zero_point = _affine(*out_range)
-                convs.append(q)
-        finally:
-            torch.backends.quantized.engine = engine
-        self.convs = nn.ModuleList(convs)
+        self.convs = nn.ModuleList(_onednn_conv3d(w, b, _affine(*out_range)) for (w, b), out_range in zip(weights, ranges["outputs"]))
 
     def _conv(self, k: int, x: Tensor) -> Tensor:
-        scale, zero_point = self.inputs[k]
-        q = torch.quantize_per_tensor(x.float().contiguous(memory_format=torch.channels_last_3d), scale, zero_point, torch.quint8)
-        return self.convs[k](q).dequantize()
+        return self.convs[k](_quantize_cl(x, self.inputs[k])).dequantize()
 
     def forward(self, context: Tensor) -> Tensor:
         with _quiet():
@@ -427,30 +434,22 @@ class Int8Conv3d(nn.Module):
 
     def __init__(self, conv: nn.Conv3d, input_range: list[float], output_range: list[float]):
         super().__init__()
-        import torch.ao.nn.quantized as nnq
-
-        w = conv.weight.detach().float().contiguous()
+        if len(set(conv.stride)) != 1 or len(set(conv.padding)) != 1 or tuple(conv.dilation) != (1, 1, 1) or conv.groups != 1:
+            raise ValueError("Int8Conv3d needs equal strides and paddings along the axes, no dilation, one group")
         b = conv.bias.detach().float() if conv.bias is not None else None
         self.input_affine = _affine(*input_range, levels=CONV3D_INPUT_LEVELS)
-        engine = torch.backends.quantized.engine
-        torch.backends.quantized.engine = FUSION_ENGINE  # packed weights keep the engine they were packed with
-        try:
-            scale = (w.abs().amax(dim=(1, 2, 3, 4)) / 127.0).clamp_min(1e-12)
-            qw = torch.quantize_per_channel(w, scale.double(), torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
-            q = nnq.Conv3d(
-                conv.in_channels, conv.out_channels, tuple(conv.kernel_size), stride=tuple(conv.stride), padding=tuple(conv.padding), dilation=tuple(conv.dilation)
-            )
-            q.set_weight_bias(qw, b)
-            q.scale, q.zero_point = _affine(*output_range)
-        finally:
-            torch.backends.quantized.engine = engine
-        self.conv = q
+        self.conv = _onednn_conv3d(conv.weight.detach(), b, _affine(*output_range), stride=conv.stride[0], padding=conv.padding[0])
 
     def forward(self, x: Tensor) -> Tensor:
-        scale, zero_point = self.input_affine
         with _quiet():
-            q = torch.quantize_per_tensor(x.float().contiguous(memory_format=torch.channels_last_3d), scale, zero_point, torch.quint8)
-            return self.conv(q).dequantize()
+            return self.conv(_quantize_cl(x, self.input_affine)).dequantize()
+
+
+def _replace(fast: nn.Module, name: str, make) -> None:
+    """Put ``make(module)`` where the submodule ``name`` of ``fast`` is."""
+    parent, _, child = name.rpartition(".")
+    owner = fast.get_submodule(parent) if parent else fast
+    setattr(owner, child, make(owner.get_submodule(child)))
 
 
 def use_int8_conv3d(fast: nn.Module, ranges: dict[str, list[list[float]]]) -> int:
@@ -461,9 +460,7 @@ def use_int8_conv3d(fast: nn.Module, ranges: dict[str, list[list[float]]]) -> in
     if unknown:
         raise ValueError(f"int8 3-D convolution ranges name convolutions this model lacks: {unknown[:2]}")
     for name, (input_range, output_range) in ranges.items():
-        parent, _, child = name.rpartition(".")
-        owner = fast.get_submodule(parent) if parent else fast
-        setattr(owner, child, Int8Conv3d(owner.get_submodule(child), input_range, output_range))
+        _replace(fast, name, lambda conv, i=input_range, o=output_range: Int8Conv3d(conv, i, o))
     return len(ranges)
 
 
@@ -529,35 +526,20 @@ class Int8ConvTranspose3d(nn.Module):
 
     def __init__(self, conv: nn.ConvTranspose3d, input_range: list[float], output_range: list[float], relu: bool = False):
         super().__init__()
-        import torch.ao.nn.quantized as nnq
-
         if not subpixel_form(conv):
             raise ValueError("Int8ConvTranspose3d needs kernel 4, stride 2, padding 1")
-        w, b = subpixel_weights(conv)
         self.out_channels = conv.out_channels
         self.input_affine = _affine(*input_range, levels=CONV3D_INPUT_LEVELS)
         lo, hi = output_range
-        engine = torch.backends.quantized.engine
-        torch.backends.quantized.engine = FUSION_ENGINE
-        try:
-            scale = (w.abs().amax(dim=(1, 2, 3, 4)) / 127.0).clamp_min(1e-12)
-            qw = torch.quantize_per_channel(w, scale.double(), torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
-            q = nnq.Conv3d(w.shape[1], w.shape[0], 2, padding=1)
-            q.set_weight_bias(qw, b)
-            q.scale, q.zero_point = _affine(0.0 if relu else lo, hi)
-        finally:
-            torch.backends.quantized.engine = engine
-        self.conv = q
+        self.conv = _onednn_conv3d(*subpixel_weights(conv), _affine(0.0 if relu else lo, hi), padding=1)
 
     def forward(self, x: Tensor) -> Tensor:
-        scale, zero_point = self.input_affine
         with _quiet():
-            q = torch.quantize_per_tensor(x.float().contiguous(memory_format=torch.channels_last_3d), scale, zero_point, torch.quint8)
-            return interleave_parities(self.conv(q).dequantize(), self.out_channels)
+            return interleave_parities(self.conv(_quantize_cl(x, self.input_affine)).dequantize(), self.out_channels)
 
 
 # The decoder's inputs (ReLU outputs) in 7-bit codes up to their 99.99th percentile, not their
-# maximum: IoU@0.3 0.6748 / 0.7129 at 1 / 8 views against 0.6746 / 0.7131 in fp32 and 0.6726 / 0.7106
+# maximum: IoU@0.3 0.6743 / 0.7129 at 1 / 8 views against 0.6746 / 0.7131 in fp32 and 0.6726 / 0.7106
 # with the maximum (78 category objects, seed 7).
 DECODER_INPUT_QUANTILE = 0.9999
 
@@ -583,12 +565,10 @@ def use_int8_decoder(fast: nn.Module, ranges: dict[str, list[list[float]]]) -> i
     for name, (input_range, output_range) in ranges.items():
         parent, _, child = name.rpartition(".")
         owner = fast.get_submodule(parent)
-        siblings = list(owner.children())
-        index = [n for n, _ in owner.named_children()].index(child)
-        relu = any(isinstance(m, (nn.ReLU,)) for m in siblings[index + 1 : index + 3]) and all(
-            isinstance(m, (nn.ReLU, nn.Identity)) for m in siblings[index + 1 : index + 3]
-        )
-        setattr(owner, child, Int8ConvTranspose3d(owner.get_submodule(child), input_range, output_range, relu=relu))
+        names = [n for n, _ in owner.named_children()]
+        following = [m for m in list(owner.children())[names.index(child) + 1 :] if not isinstance(m, nn.Identity)]  # a folded BatchNorm is an Identity
+        relu = bool(following) and isinstance(following[0], nn.ReLU)
+        _replace(fast, name, lambda conv, i=input_range, o=output_range, r=relu: Int8ConvTranspose3d(conv, i, o, relu=r))
     return len(ranges)
 
 
