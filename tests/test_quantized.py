@@ -99,7 +99,11 @@ def test_int8_fusion_scores_as_the_float_one_and_the_fast_path_uses_its_stored_r
         score8 = Q.Int8FusionScore(exact.fusion, ranges)
         assert torch.backends.quantized.engine == engine
         ref, out = exact.fusion.score(context), score8(context)
+        # the share riding along with zero weights: the same bits as the pipeline on the cut-down convolutions
+        plain = [Q._onednn_conv3d(w, b, Q._affine(*o)) for (w, b), o in zip(Q._fusion_convs(exact.fusion), ranges["outputs"])]
+        same = Q._fusion_pipeline(score8.shape, context, lambda k, x: plain[k](Q._quantize_cl(x, score8.inputs[k])).dequantize())[0]
     assert out.shape == ref.shape and float((out - ref).norm() / ref.norm()) < 0.05
+    assert torch.equal(out, same)
     with pytest.raises(ValueError, match="do not fit"):
         Q.Int8FusionScore(exact.fusion, {"inputs": ranges["inputs"][1:], "outputs": ranges["outputs"]})
     monkeypatch.setenv("P2V_PRECISION", "int8")
