@@ -19,7 +19,8 @@ through :func:`choices` and :func:`use_bf16`:
 * ``compile_inference``: whether ``torch.compile`` pays for one reconstruction (it does not
   anywhere measured: tens of seconds of compilation per view count);
 * ``int8_encoder_inference``: the image encoder in int8 (Pix2Vox++'s, the calibrated route's ResNet stem; :mod:`p2v.models.quantized`,
-  fbgemm), where neither bf16 nor more fp32 FLOPs are to be had.
+  oneDNN's kernels, fbgemm's where there are none), and with it the fusions, the decoder and the calibrated
+  route's 3-D convolutions where the checkpoint stores their ranges: where neither bf16 nor more fp32 FLOPs are to be had.
 
 Overrides: ``precision`` arguments (``"auto"``, ``"fp32"``, ``"bf16"``, ``"int8"`` (inference:
 the int8 encoder, fp32 elsewhere), the commands' ``--precision``) and, process-wide, :func:`set_precision` or the environment variable
@@ -84,7 +85,8 @@ CHOICES: dict[str, CpuChoices] = {
     # the noise), stage 2 on the cache: 2913 vs 2918 ms: channels-last kept; the padded fusion
     # 11-15 % faster than the unpadded one.
     # int8 encoder (fbgemm): 1.6x the fp32 encoder (2 cores: 15.9 -> 10.0 ms at 1 view, 122 -> 75
-    # ms at 8), IoU@0.3 unchanged within 0.0005 (39 objects, 1 and 4 views).
+    # ms at 8), IoU@0.3 unchanged within 0.0005 (39 objects, 1 and 4 views); oneDNN's int8 kernels
+    # 1.02-1.11x fbgemm's for the whole Pix2Vox++/F at 1-8 views, IoU within 0.0004 of fp32.
     "avx2": CpuChoices(
         "avx2", False, False, True, True, True, True, 8, False, "measured (AMD EPYC, AVX2, 2 cores)", bf16_slowdown=17.0, int8_encoder_inference=True
     ),

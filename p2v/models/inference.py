@@ -147,11 +147,11 @@ class GemmConvTranspose3d(nn.Module):
         weights for 8 rows per view: 12.8 MB in float32, 3.2 MB in int8; 1.7 → 0.3 ms at one
         view, 4.3 → 1.5 ms at 8 (2 AVX2 cores), 0.6 % mean error of the product. Only a CPU
         float32 product uses it."""
-        from p2v.models.quantized import _quiet
+        from p2v.models.quantized import LINEAR_ENGINE, _quiet, quantized_engine
 
         wt = self.weight_matrix.t().contiguous()
         scales = (wt.abs().amax(1).clamp_min(1e-12) / 127).double()
-        with _quiet():
+        with _quiet(), quantized_engine(LINEAR_ENGINE):
             q = torch.quantize_per_channel(wt, scales, torch.zeros(wt.shape[0], dtype=torch.long), 0, torch.qint8)
             self._int8 = torch.ops.quantized.linear_prepack(q, None)
 

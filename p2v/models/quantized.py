@@ -74,7 +74,29 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from p2v.models.resnet import BasicBlock, Bottleneck
 
-ENGINE = "x86"  # fbgemm for convolutions (the only engine with per-channel int8 conv on x86), onednn-free
+# The engine the image encoders' int8 convolutions are packed for: oneDNN's int8 2-D convolutions
+# run 1.4-1.8x faster than fbgemm's on AVX2 (8 x 64 -> 64 at 56², 2 threads: 6.7 against 9.7 ms;
+# 8 x 128 -> 128 at 28²: 5.4 against 9.9), the whole Pix2Vox++/F 0-10 % faster (more with more
+# views), the same IoU; fbgemm ("x86") where this PyTorch has no oneDNN engine.
+ENGINE = "onednn"
+LINEAR_ENGINE = "x86"  # fbgemm's dynamic int8 linear (GemmConvTranspose3d.to_int8), 7-bit rows
+
+
+def engine_for(preferred: str) -> str:
+    """``preferred`` where this PyTorch has that quantized engine, else fbgemm's ``x86``."""
+    return preferred if preferred in torch.backends.quantized.supported_engines else "x86"
+
+
+@contextlib.contextmanager
+def quantized_engine(name: str):
+    """Pack quantized weights for engine ``name`` inside the block (packed weights keep the engine
+    they were packed with); the global engine is as it was afterwards."""
+    before = torch.backends.quantized.engine
+    torch.backends.quantized.engine = engine_for(name)
+    try:
+        yield
+    finally:
+        torch.backends.quantized.engine = before
 CALIBRATION_ROOT = Path(__file__).resolve().parents[1] / "examples" / "sample"
 
 
@@ -82,7 +104,8 @@ def _weight_observer():
     return PerChannelMinMaxObserver.with_args(dtype=torch.qint8, qscheme=torch.per_channel_symmetric)
 
 
-# Activations: quint8 in [0, 127] (7 bits), what fbgemm needs on CPUs without VNNI.
+# Activations: quint8 in [0, 127] (7 bits): on CPUs without VNNI the int8 kernels (fbgemm's and oneDNN's)
+# multiply u8 by s8 in int16 pairs, which 8-bit codes can saturate.
 _ACTIVATION = dict(dtype=torch.quint8, quant_min=0, quant_max=127)
 CALIBRATION_QCONFIG = QConfig(activation=HistogramObserver.with_args(**_ACTIVATION), weight=_weight_observer())
 PLACEHOLDER_QCONFIG = QConfig(activation=MinMaxObserver.with_args(**_ACTIVATION), weight=_weight_observer())
@@ -170,7 +193,6 @@ def input_channels(encoder: nn.Module) -> int:
 
 
 def _observed(encoder: nn.Module, qconfig: QConfig) -> nn.Sequential:
-    torch.backends.quantized.engine = ENGINE
     q = quantizable(copy.deepcopy(encoder))
     q.qconfig = qconfig
     return prepare(q.eval(), inplace=False)
@@ -194,7 +216,8 @@ def calibrate(encoder: nn.Module, images: Tensor) -> dict[str, list[float]]:
         obs = _observed(encoder, CALIBRATION_QCONFIG)
         for chunk in images.float().split(8):
             obs(chunk)
-        return scales_of(convert(obs, inplace=False))
+        with quantized_engine(ENGINE):
+            return scales_of(convert(obs, inplace=False))
 
 
 class Int8Encoder(nn.Module):
@@ -232,7 +255,8 @@ def int8_encoder(encoder: nn.Module, scales: dict[str, list[float]] | None = Non
     with _quiet():
         obs = _observed(encoder, PLACEHOLDER_QCONFIG)
         obs(torch.zeros(1, input_channels(encoder), 64, 64))  # every observer needs a value; the scales are replaced below
-        q = convert(obs, inplace=False)
+        with quantized_engine(ENGINE):
+            q = convert(obs, inplace=False)
     found = dict(_quantized_modules(q))
     if set(found) != set(scales):
         raise ValueError(f"int8 scales do not fit this encoder (missing {sorted(set(found) - set(scales))[:3]}, unknown {sorted(set(scales) - set(found))[:3]})")
@@ -327,17 +351,13 @@ def _onednn_conv3d(w: Tensor, b: Tensor | None, output_affine: tuple[float, int]
     (symmetric int8), ``b`` in float, the output at ``output_affine`` (quint8 ``(scale, zero_point)``)."""
     import torch.ao.nn.quantized as nnq
 
-    engine = torch.backends.quantized.engine
-    torch.backends.quantized.engine = FUSION_ENGINE  # packed weights keep the engine they were packed with
-    try:
+    with quantized_engine(FUSION_ENGINE):
         w = w.float().contiguous()
         scale = (w.abs().amax(dim=(1, 2, 3, 4)) / 127.0).clamp_min(1e-12)
         qw = torch.quantize_per_channel(w, scale.double(), torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
         q = nnq.Conv3d(w.shape[1], w.shape[0], tuple(w.shape[2:]), stride=stride, padding=padding)
         q.set_weight_bias(qw, b)
         q.scale, q.zero_point = output_affine
-    finally:
-        torch.backends.quantized.engine = engine
     return q
 
 
