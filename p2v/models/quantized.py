@@ -5,13 +5,15 @@ the fp32 fast path is bound by the encoder's FLOPs (docs/performance.md). fbgemm
 convolutions run there at 1.6× the speed of oneDNN's fp32 ones on the same encoder (2 cores:
 15.9 → 10.0 ms per image at 1 view, 122 → 75 ms at 8), and the reconstructions do not move:
 IoU@0.3 0.6441 / 0.6809 in fp32 against 0.6443 / 0.6805 in int8 at 1 / 4 views (39 objects of
-the 13 categories, a data-set seed no model saw). :data:`p2v.cpu.CHOICES` says where it is
-used (``int8_encoder_inference``); ``--precision fp32`` turns it off.
+the 13 categories, a data-set seed no model saw). The convolutions are now packed for oneDNN's
+int8 kernels (:data:`ENGINE`; fbgemm's where a PyTorch has none), 1.4–1.8× fbgemm's per 3×3
+convolution on AVX2. :data:`p2v.cpu.CHOICES` says where it is used (``int8_encoder_inference``);
+``--precision fp32`` turns it off.
 
 What is quantized: every convolution of :class:`p2v.models.encoder.Encoder` (the truncated
 ResNet-18/50 and the three conv blocks), with its BatchNorm folded in and its ReLU fused:
 weights per output channel (symmetric int8), activations per tensor (unsigned, 7 bits: the
-range fbgemm's AVX2 kernels accumulate without overflow), residual additions as int8
+range AVX2's int8 kernels accumulate without overflow), residual additions as int8
 ``add_relu``; max pooling works on the int8 values as they are. The input is quantized once
 and the 7×7 feature map dequantized at the end, so the decoder and everything after it run as
 before. The calibrated route's :class:`~lsm_fusion.unet2d.ResNetStem` (``conv1 … layer1`` and its
