@@ -160,27 +160,26 @@ def prepare_fast(model: nn.Module, use_bf16: bool, device: torch.device, **overr
     int8_fusion = overrides.pop("int8_fusion", use_int8(device) and not use_bf16)
     kw.update(overrides)
     fast = prepare_for_inference(copy.deepcopy(model), **kw)
+    from p2v.models import quantized as Q
+
+    example = Q.example_images(2).to(device) if (int8 or int8_fusion) and hasattr(fast, "encode_decode") else None
     if int8:
         use_int8_encoder(fast, model)
-        if hasattr(fast, "encode_decode"):
+        if example is not None and Q.int8_decoder_names(fast):
             # and the decoder's transposed convolutions, their ranges measured on the example's views
-            from p2v.models import quantized as Q
             from p2v.models.inference import use_int8_decoder
 
-            if Q.int8_decoder_names(fast):
-                use_int8_decoder(fast, Q.decoder_ranges(fast, Q.example_images(2).to(device)))
-    if int8_fusion and hasattr(fast, "encode_decode"):
+            use_int8_decoder(fast, Q.decoder_ranges(fast, example))
+    if int8_fusion and example is not None:
         # Pix2Vox++'s fusion in int8 too, its ranges measured on the example's views (the bundled
         # checkpoint stores them: scripts/calibrate_int8.py)
-        from p2v.models import quantized as Q
         from p2v.models.inference import FastMultiScaleContextFusion, use_int8_fusion
 
         if isinstance(getattr(fast, "fusion", None), FastMultiScaleContextFusion):
-            use_int8_fusion(fast, Q.calibrate_fusion(fast, Q.example_images(2).to(device)))
+            use_int8_fusion(fast, Q.calibrate_fusion(fast, example))
     elif int8_fusion and hasattr(fast, "unet3d"):
         # the calibrated route's fusion and 3³ convolutions (per-view block, 3-D U-Net) in int8, as the
         # bundled checkpoint has them; these random weights' ranges measured on the benchmark's own inputs
-        from p2v.models import quantized as Q
         from p2v.models.inference import use_int8_conv3d, use_int8_fusion
 
         keys = ("images", "K", "R", "t", "image_size", "grid_translate", "grid_scale")

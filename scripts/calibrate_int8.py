@@ -42,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     from p2v.errors import P2VError
     from p2v.io import write_json
     from p2v.models import quantized as Q
+    from p2v.models.inference import inference_model
 
     try:
         stem = resolve_model(args.checkpoint, args.route)
@@ -82,11 +83,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{json_path.name}: int8 3-D convolutions calibrated on {grid['source']}; occupancy at 0.3 agrees with float on {100 * grid['agreement']:.2f} % of voxels")
         if grid["fusion"] is not None:
             data["int8_fusion"] = {"calibration": grid["source"], "ranges": grid["fusion"]}
-    decoder = _decoder_ranges(net, images)
+    fast = inference_model(net, "cpu", bf16="fp32") if hasattr(net, "encode_decode") else None  # float throughout: what int8 is measured against
+    decoder = _decoder_ranges(net, fast, images) if fast is not None else None
     if decoder is not None:
         data["int8_decoder"] = {"calibration": source, **decoder}
         print(f"{json_path.name}: int8 decoder calibrated on {source}; context error {100 * decoder['relative_error']:.2f} % (relative L2)")
-    fusion = _fusion_ranges(net, images)
+    fusion = _fusion_ranges(fast, images) if fast is not None else None
     if fusion is not None:
         data["int8_fusion"] = {"calibration": source, **fusion}
         print(f"{json_path.name}: int8 fusion calibrated on {source}; score error {100 * fusion['relative_error']:.2f} % (relative L2)")
@@ -94,18 +96,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _fusion_ranges(net, images):
+def _fusion_ranges(fast, images):
     """Pix2Vox++'s multi-scale context fusion: the activation ranges of its int8 form
-    (:class:`p2v.models.quantized.Int8FusionScore`) on the decoder's contexts of ``images``, and the
-    scores' relative error there; None for a model without one."""
+    (:class:`p2v.models.quantized.Int8FusionScore`) on the decoder's contexts of ``images`` (from
+    ``fast``, its float inference form), and the scores' relative error there; None for a model without one."""
     import torch
 
     from p2v.models import quantized as Q
-    from p2v.models.inference import FastMultiScaleContextFusion, inference_model
+    from p2v.models.inference import FastMultiScaleContextFusion
 
-    if not hasattr(net, "encode_decode"):
-        return None
-    fast = inference_model(net, "cpu", bf16="fp32")  # float throughout: the contexts and scores int8 is measured against
     if not isinstance(getattr(fast, "fusion", None), FastMultiScaleContextFusion):
         return None
     ranges = Q.calibrate_fusion(fast, images[:, :3])
@@ -116,18 +115,15 @@ def _fusion_ranges(net, images):
     return {"relative_error": round(float((out - ref).norm() / ref.norm()), 5), "ranges": ranges}
 
 
-def _decoder_ranges(net, images):
+def _decoder_ranges(net, fast, images):
     """Pix2Vox++'s decoder: the ranges of its transposed convolutions' int8 form
-    (:class:`p2v.models.quantized.Int8ConvTranspose3d`) on ``images``, and the contexts' relative
-    error there; None for a model without one."""
+    (:class:`p2v.models.quantized.Int8ConvTranspose3d`) on ``images`` (``fast``: ``net``'s float
+    inference form), and the contexts' relative error there; None for a model without them."""
     import torch
 
     from p2v.models import quantized as Q
     from p2v.models.inference import inference_model, use_int8_decoder
 
-    if not hasattr(net, "encode_decode"):
-        return None
-    fast = inference_model(net, "cpu", bf16="fp32")
     if not Q.int8_decoder_names(fast):
         return None
     ranges = Q.decoder_ranges(fast, images[:, :3])

@@ -591,14 +591,17 @@ def inference_model(
         channels_last=(row.channels_last_2d_inference, row.channels_last_3d_inference),
         fusion_channel_block=row.fusion_channel_block,
     )
-    if use_int8(device, bf16) and (requested_precision(bf16) == "int8" or has_int8_scales(model)):
-        use_int8_encoder(fast, model)  # "auto": only a checkpoint with stored ranges (a calibration pass would cost more than it saves)
-    if use_int8(device, bf16) and getattr(getattr(model, "fusion", None), "int8_ranges", None) is not None:
-        use_int8_fusion(fast, model.fusion.int8_ranges)
-    if use_int8(device, bf16) and getattr(model, "int8_conv3d_ranges", None) is not None:
-        use_int8_conv3d(fast, model.int8_conv3d_ranges)
-    if use_int8(device, bf16) and getattr(model, "int8_decoder_ranges", None) is not None:
-        use_int8_decoder(fast, model.int8_decoder_ranges)
+    if use_int8(device, bf16):
+        if requested_precision(bf16) == "int8" or has_int8_scales(model):
+            use_int8_encoder(fast, model)  # "auto": only a checkpoint with stored ranges (a calibration pass would cost more than it saves)
+        # the other int8 forms where the checkpoint stores their ranges (scripts/calibrate_int8.py)
+        for ranges, use in (
+            (getattr(getattr(model, "fusion", None), "int8_ranges", None), use_int8_fusion),
+            (getattr(model, "int8_conv3d_ranges", None), use_int8_conv3d),
+            (getattr(model, "int8_decoder_ranges", None), use_int8_decoder),
+        ):
+            if ranges is not None:
+                use(fast, ranges)
     model.train(was_training)
     return fast
 
@@ -641,14 +644,23 @@ def use_int8_fusion(fast: nn.Module, ranges: dict) -> bool:
     (:class:`p2v.models.quantized.Int8FusionScore`, from the activation ranges a checkpoint stores:
     ``scripts/calibrate_int8.py``); False, and nothing changed, where ``fast`` has no such fusion or
     this PyTorch has no oneDNN quantized engine."""
-    from p2v.models.quantized import FUSION_ENGINE, Int8FusionScore
+    from p2v.models.quantized import Int8FusionScore
 
     fusion = getattr(fast, "fusion", None)
-    if not isinstance(fusion, FastMultiScaleContextFusion) or FUSION_ENGINE not in torch.backends.quantized.supported_engines:
+    if not isinstance(fusion, FastMultiScaleContextFusion):
         return False
+    return _use_onednn_int8(fast, ranges, lambda f, r: setattr(fusion, "int8", Int8FusionScore(fusion, r)), "int8_fusion")
 
-    fusion.int8 = Int8FusionScore(fusion, ranges)
-    getattr(fast, PREPARED)["int8_fusion"] = True
+
+def _use_onednn_int8(fast: nn.Module, ranges: dict, replace, flag: str) -> bool:
+    """``replace(fast, ranges)`` (a :mod:`p2v.models.quantized` replacement) and ``flag`` in ``fast``'s
+    preparation record; False, and nothing changed, where this PyTorch has no oneDNN quantized engine."""
+    from p2v.models.quantized import FUSION_ENGINE
+
+    if FUSION_ENGINE not in torch.backends.quantized.supported_engines:
+        return False
+    replace(fast, ranges)
+    getattr(fast, PREPARED)[flag] = True
     return True
 
 
@@ -659,11 +671,7 @@ def use_int8_conv3d(fast: nn.Module, ranges: dict) -> bool:
     has no oneDNN quantized engine."""
     from p2v.models import quantized as Q
 
-    if Q.FUSION_ENGINE not in torch.backends.quantized.supported_engines:
-        return False
-    Q.use_int8_conv3d(fast, ranges)
-    getattr(fast, PREPARED)["int8_conv3d"] = True
-    return True
+    return _use_onednn_int8(fast, ranges, Q.use_int8_conv3d, "int8_conv3d")
 
 
 def use_int8_decoder(fast: nn.Module, ranges: dict) -> bool:
@@ -673,11 +681,7 @@ def use_int8_decoder(fast: nn.Module, ranges: dict) -> bool:
     quantized engine."""
     from p2v.models import quantized as Q
 
-    if Q.FUSION_ENGINE not in torch.backends.quantized.supported_engines:
-        return False
-    Q.use_int8_decoder(fast, ranges)
-    getattr(fast, PREPARED)["int8_decoder"] = True
-    return True
+    return _use_onednn_int8(fast, ranges, Q.use_int8_decoder, "int8_decoder")
 
 
 def inference_autocast(model: nn.Module, device: str | torch.device = "cpu"):
