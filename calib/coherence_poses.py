@@ -448,6 +448,7 @@ def match_views(
     min_inliers: int = 15,
     max_features: int = 1000,
     min_size: int = 256,
+    workers: int = 0,
 ) -> list[ViewPair]:
     """Relative rotations of view pairs from SIFT matches inside the masks (OpenCV: ratio test,
     essential matrix by RANSAC with the given K, ``recoverPose``).
@@ -460,9 +461,13 @@ def match_views(
         images: ``V`` images ``(H, W, 3)`` uint8 RGB (or ``(H, W)`` grey) of the masks' size.
         masks: ``(V, H, W)`` masks (features are taken inside them).
         K: ``(3, 3)`` or ``(V, 3, 3)`` intrinsics (default R2N2's camera).
+        workers: threads the pairs are matched on (0: torch's thread count). The essential
+            matrices are most of the time (RANSAC runs to its iteration cap where a pair's matches
+            are mostly outliers) and OpenCV runs each on one core; its RANSAC draws from its own
+            fixed seed, so the pairs are the same on any number of threads.
 
     Returns:
-        :class:`ViewPair` list; weight ``min(1, inliers / (3 · min_inliers))``.
+        :class:`ViewPair` list in ``(i, j)`` order; weight ``min(1, inliers / (3 · min_inliers))``.
     """
     import cv2
     import numpy as np
@@ -476,47 +481,53 @@ def match_views(
     K = torch.as_tensor(r2n2_intrinsics(w, h) if K is None else K, dtype=torch.float64)
     K = K.expand(v, 3, 3) if K.shape == (3, 3) else K
     up = max(1.0, min_size / max(h, w))
-    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.01)
-    feats = []
-    for img, m in zip(images, masks):
+    grey = []
+    for img in images:
         g = np.asarray(img)
         if g.ndim == 3:
             g = cv2.cvtColor(np.ascontiguousarray(g[..., :3]), cv2.COLOR_RGB2GRAY)
         if g.shape != (h, w):
             raise CoherencePoseError(f"images must be {w}×{h} like the masks, got {g.shape[1]}×{g.shape[0]}")
-        mm = (m.numpy() >= 0.5).astype(np.uint8) * 255
+        grey.append(g)
+
+    def detect(k: int) -> tuple[np.ndarray, np.ndarray | None]:
+        g, mm = grey[k], (masks[k].numpy() >= 0.5).astype(np.uint8) * 255
         if up > 1.0:
             g = cv2.resize(g, None, fx=up, fy=up, interpolation=cv2.INTER_CUBIC)
             mm = cv2.resize(mm, (g.shape[1], g.shape[0]), interpolation=cv2.INTER_NEAREST)
-        kp, des = sift.detectAndCompute(g, mm)
-        feats.append((np.array([k.pt for k in kp], np.float64).reshape(-1, 2) / up, des))
-    matcher = cv2.BFMatcher()
-    pairs = []
+        kp, des = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.01).detectAndCompute(g, mm)
+        return np.array([k.pt for k in kp], np.float64).reshape(-1, 2) / up, des
+
+    feats = _run_all(detect, list(range(v)), workers)
     threshold = max(0.75, w / 180.0)
-    for i in range(v):
-        for j in range(i + 1, v):
-            (pi, di), (pj, dj) = feats[i], feats[j]
-            if di is None or dj is None or len(di) < min_inliers or len(dj) < min_inliers:
-                continue
-            good = [m[0] for m in matcher.knnMatch(di, dj, k=2) if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
-            if len(good) < min_inliers:
-                continue
-            a = pi[[m.queryIdx for m in good]]
-            b = pj[[m.trainIdx for m in good]]
-            # Normalised coordinates: the two views may have different K.
-            na = cv2.undistortPoints(a[:, None], K[i].numpy(), None)[:, 0]
-            nb = cv2.undistortPoints(b[:, None], K[j].numpy(), None)[:, 0]
-            f = float(K[i, 0, 0])
-            try:
-                E, inl = cv2.findEssentialMat(na, nb, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=threshold / f)
-            except cv2.error:  # degenerate sample sets
-                continue
-            if E is None or E.shape != (3, 3) or not np.isfinite(E).all() or np.abs(E).sum() == 0:
-                continue
-            n, R, _, _ = cv2.recoverPose(E, na, nb, np.eye(3), mask=inl)
-            if n >= min_inliers:
-                pairs.append(ViewPair(i, j, torch.from_numpy(R).float(), int(n), min(1.0, n / (3.0 * min_inliers))))
-    return pairs
+
+    def match(ij: tuple[int, int]) -> ViewPair | None:
+        i, j = ij
+        (pi, di), (pj, dj) = feats[i], feats[j]
+        if di is None or dj is None or len(di) < min_inliers or len(dj) < min_inliers:
+            return None
+        good = [m[0] for m in cv2.BFMatcher().knnMatch(di, dj, k=2) if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
+        if len(good) < min_inliers:
+            return None
+        a = pi[[m.queryIdx for m in good]]
+        b = pj[[m.trainIdx for m in good]]
+        # Normalised coordinates: the two views may have different K.
+        na = cv2.undistortPoints(a[:, None], K[i].numpy(), None)[:, 0]
+        nb = cv2.undistortPoints(b[:, None], K[j].numpy(), None)[:, 0]
+        f = float(K[i, 0, 0])
+        try:
+            E, inl = cv2.findEssentialMat(na, nb, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=threshold / f)
+        except cv2.error:  # degenerate sample sets
+            return None
+        if E is None or E.shape != (3, 3) or not np.isfinite(E).all() or np.abs(E).sum() == 0:
+            return None
+        n, R, _, _ = cv2.recoverPose(E, na, nb, np.eye(3), mask=inl)
+        if n < min_inliers:
+            return None
+        return ViewPair(i, j, torch.from_numpy(R).float(), int(n), min(1.0, n / (3.0 * min_inliers)))
+
+    jobs = [(i, j) for i in range(v) for j in range(i + 1, v)]
+    return [p for p in _run_all(match, jobs, workers) if p is not None]
 
 
 # --------------------------------------------------------------------------- nearest-pixel coherence (search)

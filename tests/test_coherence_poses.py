@@ -303,3 +303,24 @@ def test_the_frame_is_turned_to_the_hulls_box_and_look_at_follows():
         assert abs(M[1, 1]) > 0.99
         np.testing.assert_allclose(optical_axes_center(res.cameras), res.look_at.numpy(), atol=0.05)
         assert ("yaw_deg" in res.report["frame"]) and (align or res.report["frame"]["yaw_deg"] == 0.0)
+
+
+def test_feature_pairs_are_the_same_on_one_and_two_threads_and_near_the_true_rotations():
+    from calib.coherence_poses import match_views
+    from p2v.data.r2n2 import read_metadata
+
+    folder = CAR / "rendering"
+    rgba = [np.asarray(cv2.cvtColor(cv2.imread(str(folder / f"{i:02d}.png"), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGRA2RGBA)) for i in range(8)]
+    images = [a[..., :3].copy() for a in rgba]
+    masks = torch.from_numpy(np.stack([a[..., 3] for a in rgba])).float() / 255.0
+    one, two = match_views(images, masks, workers=1), match_views(images, masks, workers=2)
+    assert one, "the textured car gives feature pairs"
+    assert [(p.i, p.j, p.inliers) for p in one] == [(p.i, p.j, p.inliers) for p in two]
+    assert all(torch.equal(a.rotation, b.rotation) for a, b in zip(one, two))
+    assert [(p.i, p.j) for p in one] == sorted((p.i, p.j) for p in one)
+    gt = r2n2_cameras(read_metadata(folder / "rendering_metadata.txt")[:8], masks.shape[-1])
+    errors = []
+    for p in one:
+        true = gt.R[p.j].double() @ gt.R[p.i].double().T
+        errors.append(math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(p.rotation.double() @ true.T)) - 1) / 2)))))
+    assert np.median(errors) < 10.0, errors
