@@ -282,6 +282,10 @@ class LSMConfig:
         return LSMConfig(**d)
 
 
+INFERENCE_CHOICES = ("prior_gate", "prior_blend", "prior_blend_containment", "hull_blend", "prior_blend_logit", "hull_blend_level", "prior_views", "hull_clip", "silhouette_fill")
+"""The :class:`LSMConfig` fields chosen after training (``scripts/bench_prior_gate.py``): how the
+network's output is combined with the prior and the hull. The weights do not depend on them."""
+
 FILL_THRESHOLD = 0.3  # silhouette_fill: the occupancy threshold reconstructions are read at (p2v reconstruct's default)
 FILL_VALUE = 0.5  # silhouette_fill: what a voxel a silhouette demands is raised to
 _LOGIT_EPS = 1e-4  # probabilities clamped to [eps, 1 - eps] before an average of logits (prior_blend_logit)

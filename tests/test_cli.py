@@ -280,3 +280,23 @@ def test_console_script_ends_one_shot_commands_fast_with_everything_written(chec
     assert json.loads((out / "report.json").read_text())["files"] and (out / "reconstruction.glb").stat().st_size > 0
     bad = subprocess.run([sys.executable, "-m", "p2v", "reconstruct", str(tmp_path / "missing.jpg"), "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "missing.jpg" in bad.stderr
+
+
+def test_train_inference_choices_come_from_the_checkpoint(checkpoints, tmp_path, capsys):
+    """``p2v train --inference-choices CKPT`` trains through CKPT's gate, averages, factor, fill and prior views."""
+    from lsm_fusion.model import INFERENCE_CHOICES
+    from p2v.checkpoint import bundled_weights, read_metadata
+
+    base = ["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--route", "calibrated", "--encoder", "resnet", "--fusion", "mctx",
+            "--hull-input", "--prior-input", "--hull-footprint", "--silhouette-input", "--print-config"]
+    assert main(base) == 0
+    plain = json.loads(capsys.readouterr().out)["model"]
+    assert main([*base, "--inference-choices", "bundled"]) == 0
+    model = json.loads(capsys.readouterr().out)["model"]
+    bundled = read_metadata(bundled_weights("calibrated"))["model_config"]
+    assert {k: model[k] for k in INFERENCE_CHOICES} == {k: bundled[k] for k in INFERENCE_CHOICES}
+    assert model["prior_blend_logit"] != plain["prior_blend_logit"], "the bundled model has choices to copy"
+    assert {k: v for k, v in model.items() if k not in INFERENCE_CHOICES} == {k: v for k, v in plain.items() if k not in INFERENCE_CHOICES}
+    assert main([*base, "--inference-choices", str(checkpoints["uncalibrated"])]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "calibrated checkpoint" in err

@@ -32,6 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(0: as they are; e.g. 0 0.25), as more per-view and hull channels",
     )
     p.add_argument("--prior-input", action="store_true", help="calibrated route: the uncalibrated reconstruction (Pix2Vox++) as a grid input, dropped at random in training")
+    p.add_argument(
+        "--inference-choices", metavar="CHECKPOINT",
+        help="calibrated route: train through the inference choices of CHECKPOINT (e.g. bundled): its prior gate, averages with the prior and "
+        "the hull, factor with the hull, fill and prior views, so that the loss is on the output as it is used",
+    )
     p.add_argument("--prior-model", default="bundled", help="calibrated route with --prior-input: the uncalibrated checkpoint that makes the prior (default: the bundled Pix2Vox++/F)")
     p.add_argument("--prior-dropout", type=float, default=0.3, help="calibrated route with --prior-input: fraction of training samples that get no prior (default: %(default)s)")
     p.add_argument("--freeze-per-view", action="store_true", help="calibrated route: train only the 3D part (3D U-Net, hull/prior inputs); image encoder, view block and fusion frozen")
@@ -105,6 +110,7 @@ def config_from_args(args: argparse.Namespace):
             prior_input=args.prior_input,
             hull_footprint=args.hull_footprint,
             hull_levels=tuple(args.hull_levels),
+            **(inference_choices(args.inference_choices) if args.inference_choices else {}),
         ).to_dict()
     if args.max_views < 1 or args.batch_size < 1:
         raise P2VError("--max-views and --batch-size must be at least 1")
@@ -137,6 +143,19 @@ def config_from_args(args: argparse.Namespace):
         prior_dropout=args.prior_dropout,
         ema_decay=args.ema,
     )
+
+
+def inference_choices(checkpoint: str) -> dict:
+    """The inference choices (:data:`lsm_fusion.model.INFERENCE_CHOICES`) of a calibrated checkpoint's model config."""
+    from lsm_fusion.model import INFERENCE_CHOICES
+    from p2v.checkpoint import read_metadata, resolve_model
+    from p2v.errors import P2VError
+
+    meta = read_metadata(resolve_model(None if checkpoint == "bundled" else checkpoint, "calibrated"))
+    if meta.get("route") != "calibrated":
+        raise P2VError(f"--inference-choices needs a calibrated checkpoint, {checkpoint} is {meta.get('route')}")
+    config = meta.get("model_config", {})
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k in INFERENCE_CHOICES}
 
 
 def precision(args: argparse.Namespace) -> str:
