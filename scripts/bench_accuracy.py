@@ -102,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from p2v.baseline import CategoryMeanBaseline
+    from p2v.cpu import describe
     from p2v.data.augment import Preprocess
     from p2v.data.r2n2 import R2N2Dataset
     from p2v.evaluate import EvalConfig, evaluate
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     base = CategoryMeanBaseline.fit(args.floor_data or args.data)
     floor = _with_pooled_floor(base, args.data).score(args.data, "test", max_objects_per_category=args.max_objects_per_category)
-    results: dict[str, Any] = {"data": str(args.data), "views": args.views, "floor": floor, "models": {}}
+    results: dict[str, Any] = {"data": str(args.data), "views": args.views, "machine": describe(), "floor": floor, "models": {}}
     for item in args.models:
         label, _, spec = item.partition("=")
         if not spec:

@@ -45,7 +45,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchlib import load
+from benchlib import load, machine
 
 from calib.align import first_view_gauge, gauge_ref_to_est
 from calib.cameras import Cameras
@@ -150,6 +150,7 @@ def main() -> int:
         "features": args.features,
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(options).items()},
         "threads": torch.get_num_threads(),
+        "machine": machine(),
         "load_before": load(),
         "sets": {},
     }

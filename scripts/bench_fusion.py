@@ -34,6 +34,7 @@ def main() -> None:
     import torch
 
     from p2v.checkpoint import load_checkpoint, load_state, save_checkpoint
+    from p2v.cpu import describe
     from p2v.evaluate import EvalConfig, evaluate
     from p2v.io import write_json
     from p2v.models import ModelConfig, Pix2VoxPP
@@ -44,7 +45,7 @@ def main() -> None:
     out = Path(args.out)
     refiner = args.variant == "A"
     common = dict(data=args.data, route="uncalibrated", batch_size=args.batch_size, workers=args.workers, bf16=args.bf16, val_views=0)
-    results: dict = {"data": args.data, "variant": args.variant, "stage1_epochs": args.stage1_epochs, "stage2_epochs": args.stage2_epochs, "runs": {}}
+    results: dict = {"data": args.data, "machine": describe(), "variant": args.variant, "stage1_epochs": args.stage1_epochs, "stage2_epochs": args.stage2_epochs, "runs": {}}
 
     t0 = time.perf_counter()
     s1 = TrainConfig(out=str(out / "stage1"), model=ModelConfig(args.variant, 32, "mctx", refiner).to_dict(), stages=[Stage("single-view", args.stage1_epochs, 1, False, False, 1e-3, int(0.6 * args.stage1_epochs) or None)], **common)

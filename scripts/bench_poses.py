@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from calib.align import align_cameras
 from calib.cameras import Cameras, r2n2_intrinsics
 from calib.colmap import ColmapOptions, PoseEstimationError, estimate_poses
+from p2v.cpu import describe
 from p2v.io import write_json
 
 PHASES = ("prepare", "extract", "match", "map")
@@ -187,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
         "detail_contrast": args.detail_contrast,
         "detail_frequency": args.detail_frequency,
         **summarise(rows, args.views),
+        "machine": describe(),
         "load_average_before": list(load_before),
         "load_average_after": list(os.getloadavg()),
         "load_average_max_during": max(r["load_average"] for r in rows) if rows else None,

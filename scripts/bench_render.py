@@ -23,7 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchlib import load  # noqa: E402
+from benchlib import load, machine  # noqa: E402
 
 
 def cpu_seconds() -> float:
@@ -122,6 +122,7 @@ def main() -> int:
         "benchmark": "p2v render --preset r2n2 (137² anti-aliased, 24 views/object, voxelization included)",
         "workers": args.workers,
         "cpu_count": os.cpu_count(),
+        "machine": machine(),
         "load_average_1min": os.getloadavg()[0],
         "runs": runs,
         "phases": phases,

@@ -25,6 +25,7 @@ import p2v
 from calib.cameras import r2n2_cameras
 from p2v.data.binvox import read_binvox
 from p2v.data.r2n2 import read_metadata, read_split
+from p2v.io import write_text
 
 
 def objects(root: Path):
@@ -163,8 +164,8 @@ def main() -> None:
             imgs = [rgba[0], im, rgba[2], rgba[3]]
             run(kind, "calibrated", imgs, masks=[x[..., 3] for x in imgs], poses=cams, bad=1)
         print(f"{k + 1}/{len(objs)} {name} {time.perf_counter() - t_start:.0f} s", file=sys.stderr, flush=True)
-        Path(args.out).write_text(json.dumps(rows))
-    Path(args.out).write_text(json.dumps(rows))
+        write_text(args.out, json.dumps(rows))
+    write_text(args.out, json.dumps(rows))
 
 
 if __name__ == "__main__":

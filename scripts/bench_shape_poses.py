@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchlib import load
+from benchlib import load, machine
 
 from calib.cameras import Cameras
 from calib.shape_poses import ShapePoseError, ShapePoseOptions, r2n2_options
@@ -161,6 +161,7 @@ def main() -> int:
         "load_before": load_before,
         "load_after": load(),
         "threads": torch.get_num_threads(),
+        "machine": machine(),
         "seconds": time.perf_counter() - t_start,
         "routes": {},
         "poses": {},
