@@ -105,6 +105,14 @@ class LSMConfig:
             count at most one of the two is non-zero. ``()`` (the default): none. Chosen with
             ``prior_blend`` by ``scripts/bench_prior_gate.py``. Probabilities are clamped to
             ``[1e-4, 1 − 1e-4]`` first.
+        aligned_prior_blend_logit: with ``prior_input``: where the cameras were found by aligning
+            this very prior to the silhouettes (:meth:`LSMFusionNet.forward`'s ``gate_prior=False``:
+            shape-prior poses), the prior's weight in the average of logits is at least this, at
+            every view count: the prior agrees with those cameras by construction, while their
+            errors misplace what the views unproject. 0 (the default): ``prior_blend_logit`` as
+            with any cameras. An inference choice, made on validation data (the training data's
+            validation split, 54 objects, shape-prior poses: IoU@0.3 rises with the weight up to
+            0.6–0.7 at 2–8 views and is flat within 0.001 there).
         hull_blend: with masks: per view count, the weight ``w`` of the visual hull carved at
             ``hull_blend_level`` in an average with the output, ``(1 − w)·output + w·hull``, for
             the samples whose output was not averaged with the prior (no prior, prior gated out or
@@ -164,6 +172,7 @@ class LSMConfig:
     prior_blend_containment: float = 0.0
     hull_blend: tuple[float, ...] = ()
     prior_blend_logit: tuple[float, ...] = ()
+    aligned_prior_blend_logit: float = 0.0
     hull_blend_level: float = 0.25
     prior_views: int = 0
     hull_clip: tuple[float, ...] = ()
@@ -190,6 +199,10 @@ class LSMConfig:
         for v in range(1, max(len(self.prior_blend), len(self.prior_blend_logit)) + 1):
             if self.blend_weight(v) > 0 and self.blend_logit_weight(v) > 0:
                 raise ValueError(f"prior_blend and prior_blend_logit are both non-zero at {v} views: one average per view count")
+        if not 0.0 <= self.aligned_prior_blend_logit <= 1.0:
+            raise ValueError(f"aligned_prior_blend_logit must be in [0, 1], got {self.aligned_prior_blend_logit}")
+        if self.aligned_prior_blend_logit > 0 and not self.prior_input:
+            raise ValueError("aligned_prior_blend_logit needs prior_input")
         if not 0.0 <= self.prior_blend_containment <= 1.0:
             raise ValueError(f"prior_blend_containment must be in [0, 1], got {self.prior_blend_containment}")
         if self.prior_blend_containment > 0 and not self.hull_input:
@@ -225,9 +238,11 @@ class LSMConfig:
         """The prior's weight in the output at ``views`` views (``prior_blend``; 0 without)."""
         return self._at_views(self.prior_blend, views)
 
-    def blend_logit_weight(self, views: int) -> float:
-        """The prior's weight in the average of logits at ``views`` views (``prior_blend_logit``; 0 without)."""
-        return self._at_views(self.prior_blend_logit, views)
+    def blend_logit_weight(self, views: int, aligned: bool = False) -> float:
+        """The prior's weight in the average of logits at ``views`` views (``prior_blend_logit``; 0 without);
+        ``aligned``: the cameras come from aligning the prior (at least ``aligned_prior_blend_logit``)."""
+        w = self._at_views(self.prior_blend_logit, views)
+        return max(w, self.aligned_prior_blend_logit) if aligned else w
 
     def hull_clip_weight(self, views: int) -> float:
         """``c`` of ``hull_clip`` for ``views`` views (0 without one)."""
@@ -282,7 +297,10 @@ class LSMConfig:
         return LSMConfig(**d)
 
 
-INFERENCE_CHOICES = ("prior_gate", "prior_blend", "prior_blend_containment", "hull_blend", "prior_blend_logit", "hull_blend_level", "prior_views", "hull_clip", "silhouette_fill")
+INFERENCE_CHOICES = (
+    "prior_gate", "prior_blend", "prior_blend_containment", "hull_blend", "prior_blend_logit", "aligned_prior_blend_logit",
+    "hull_blend_level", "prior_views", "hull_clip", "silhouette_fill",
+)
 """The :class:`LSMConfig` fields chosen after training (``scripts/bench_prior_gate.py``): how the
 network's output is combined with the prior and the hull. The weights do not depend on them."""
 
@@ -431,7 +449,7 @@ class LSMFusionNet(nn.Module):
         else:
             logits = self.unet3d(fused)
         volume = torch.sigmoid(logits)
-        w, wl = cfg.blend_weight(images.shape[1]), cfg.blend_logit_weight(images.shape[1])
+        w, wl = cfg.blend_weight(images.shape[1]), cfg.blend_logit_weight(images.shape[1], aligned=not gate_prior)
         blended = None
         if (w > 0 or wl > 0) and prior is not None:
             blended = used if (containment is None or cfg.prior_blend_containment <= 0) else used & (containment >= cfg.prior_blend_containment)

@@ -216,8 +216,9 @@ def reconstruct_calibrated(
         info["prior"] = prior_note(out, getattr(net.config, "prior_gate", 0.0), given=prior is not None, gated=gate_prior)
         if getattr(out, "prior_blended", None) is not None and bool(out.prior_blended[0]):
             v = int(images.shape[0])
-            if net.config.blend_logit_weight(v) > 0:  # σ((1 − w)·logit(network) + w·logit(prior))
-                info["prior"].update(blend=net.config.blend_logit_weight(v), blend_space="logit")
+            wl = net.config.blend_logit_weight(v, aligned=not gate_prior)
+            if wl > 0:  # σ((1 − w)·logit(network) + w·logit(prior))
+                info["prior"].update(blend=wl, blend_space="logit")
             else:  # the output is (1 − w)·network + w·prior
                 info["prior"].update(blend=net.config.blend_weight(v), blend_space="probability")
     if getattr(out, "hull_blended", None) is not None and bool(out.hull_blended[0]):

@@ -29,6 +29,7 @@ def main() -> None:
     ap.add_argument("--hull-blend", type=float, nargs="+", default=None, metavar="W", help="calibrated: LSMConfig.hull_blend, the visual hull's weight in the output at 1, 2, … views (scripts/bench_prior_gate.py chooses it)")
     ap.add_argument("--hull-blend-level", type=float, default=None, help="calibrated: LSMConfig.hull_blend_level (default 0.25, what scripts/bench_prior_gate.py measures)")
     ap.add_argument("--prior-blend-logit", type=float, nargs="+", default=None, metavar="W", help="calibrated: LSMConfig.prior_blend_logit, the prior's weight in an average of logits at 1, 2, … views (scripts/bench_prior_gate.py chooses it)")
+    ap.add_argument("--aligned-prior-blend-logit", type=float, default=None, help="calibrated: LSMConfig.aligned_prior_blend_logit, the prior's least logit weight where the cameras were aligned to it (shape-prior poses)")
     ap.add_argument("--hull-clip", type=float, nargs="+", default=None, metavar="C", help="calibrated: LSMConfig.hull_clip, the hull's weight as a factor of the output at 1, 2, … views (scripts/bench_prior_gate.py chooses it)")
     ap.add_argument("--silhouette-fill", type=int, nargs="+", default=None, choices=(0, 1), metavar="0|1", help="calibrated: LSMConfig.silhouette_fill, whether the output is made to explain every silhouette at 1, 2, … views (scripts/bench_prior_gate.py chooses it)")
     ap.add_argument("--prior-views", type=int, default=None, help="calibrated: LSMConfig.prior_views, the most views the prior is computed from where it is computed for the model alone (0: all)")
@@ -49,6 +50,7 @@ def main() -> None:
         "prior_views": args.prior_views,
         "hull_clip": tuple_or_none(args.hull_clip),
         "prior_blend_logit": tuple_or_none(args.prior_blend_logit),
+        "aligned_prior_blend_logit": args.aligned_prior_blend_logit,
         "silhouette_fill": tuple(bool(x) for x in args.silhouette_fill) if args.silhouette_fill is not None else None,
     }
     if any(v is not None for v in changes.values()):

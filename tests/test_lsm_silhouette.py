@@ -609,6 +609,33 @@ def test_prior_blend_logit_averages_logits_where_the_prior_is_averaged_in():
     assert bool(out.prior_blended[0])
 
 
+def test_aligned_prior_blend_logit_raises_the_priors_weight_only_for_cameras_aligned_to_it():
+    """``aligned_prior_blend_logit``: with ``gate_prior=False`` (shape-prior poses) the prior's logit weight
+    is at least it; with any other cameras the output is the model's without it."""
+    from lsm_fusion.model import _LOGIT_EPS
+
+    with pytest.raises(ValueError, match="aligned_prior_blend_logit needs"):
+        LSMConfig(**SMALL, aligned_prior_blend_logit=0.5)
+    with pytest.raises(ValueError, match="aligned_prior_blend_logit must be"):
+        LSMConfig(**SMALL, prior_input=True, aligned_prior_blend_logit=1.5)
+    base = LSMConfig(**SMALL, prior_input=True, prior_blend_logit=(0.7, 0.2))
+    cfg = LSMConfig(**{**base.to_dict(), "aligned_prior_blend_logit": 0.6})
+    assert LSMConfig.from_dict(cfg.to_dict()) == cfg
+    assert (cfg.blend_logit_weight(1, aligned=True), cfg.blend_logit_weight(2, aligned=True), cfg.blend_logit_weight(2)) == (0.7, 0.6, 0.2)
+    torch.manual_seed(0)
+    model = LSMFusionNet(LSMConfig(**SMALL, prior_input=True)).eval()
+    before, after = _with_weights_of(model, base), _with_weights_of(model, cfg)
+    b = _batch(b=1, v=2)
+    args = _forward_args(b)
+    prior = torch.rand(1, 32, 32, 32)
+    with torch.no_grad():
+        raw = model(*args, prior=prior)
+        torch.testing.assert_close(after(*args, prior=prior).volume, before(*args, prior=prior).volume)  # other cameras: as without it
+        aligned = after(*args, prior=prior, gate_prior=False)
+    odds = lambda x: torch.logit(x.clamp(_LOGIT_EPS, 1 - _LOGIT_EPS))  # noqa: E731
+    torch.testing.assert_close(aligned.volume, torch.sigmoid(0.4 * odds(raw.volume) + 0.6 * odds(prior)), atol=1e-5, rtol=1e-4)
+
+
 def test_bench_prior_gate_chooses_logits_where_they_average_better():
     bpg = _bench_prior_gate()
     grid = np.array(bpg.BLEND_GRID)
