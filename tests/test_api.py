@@ -174,13 +174,14 @@ def test_wrong_number_of_cameras(models):
 
 def test_bundled_calibrated_model_reports_its_average_with_the_prior():
     """Shape-prior poses put the prior in the grid's frame; where it fits the hull the bundled
-    model averages it in (as logits) and report['prior'] gives the weight of that view count and
-    the space; report['hull_clip'] the factor with the hull."""
+    model averages it in (as logits) and report['prior'] gives the weight used and the space;
+    report['hull_clip'] the factor with the hull."""
     lsm = p2v.load_model("lsm-ctx-fusion-32")
     assert lsm.config.prior_blend_logit and lsm.config.prior_blend_containment > 0
     rec = p2v.reconstruct([str(p) for p in CAR[:3]], poses="shape", lsm_model=lsm)
     prior = rec.report["prior"]
     assert rec.route == "calibrated" and prior["used"]
     assert prior["containment"] >= lsm.config.prior_blend_containment  # the example car's prior fits its hull (0.81)
-    assert prior["blend"] == lsm.config.blend_logit_weight(3) > 0 and prior["blend_space"] == "logit"
+    # shape-prior poses are the prior aligned: its weight is the aligned one (LSMConfig.aligned_prior_blend_logit)
+    assert prior["blend"] == lsm.config.blend_logit_weight(3, aligned=True) > lsm.config.blend_logit_weight(3) > 0 and prior["blend_space"] == "logit"
     assert rec.report["hull_clip"] == {"weight": lsm.config.hull_clip_weight(3)}
