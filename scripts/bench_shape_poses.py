@@ -11,7 +11,11 @@ LSM-Ctx-Fusion (``--lsm-model``) reconstructs with those poses. Recorded per n:
 * IoU@0.3 of ``uncalibrated``, ``calibrated-shape`` and ``calibrated-gt`` (the data set's
   cameras) on the same objects and views (``calibrated-auto``, which adds COLMAP at ~10 s per
   object and view count, is a row of ``p2v compare --routes ... calibrated-auto``);
-* seconds of pose estimation per object (wall; the machine's load average is recorded).
+* seconds of pose estimation per object (wall; the machine's load average is recorded);
+* with ``--aligned-prior-weights W …``: IoU@0.3 of ``calibrated-shape`` given its prior (Pix2Vox++'s
+  reconstruction from the same views, ungated: the poses are that prior aligned) with
+  ``LSMConfig.aligned_prior_blend_logit`` set to each W (rows ``calibrated-shape+prior@W``): how the
+  bundled model's weight was chosen, on the training data's validation split (``--subset val``).
 
     python scripts/bench_shape_poses.py --data data/r2n2 --model runs/f32 --objects-per-category 20 --views 2 4 8 --out runs/shape_poses
 
@@ -21,6 +25,7 @@ Writes ``OUT/bench_shape_poses.json`` and ``OUT/bench_shape_poses.png``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -68,6 +73,7 @@ def main() -> int:
     ap.add_argument("--prior", default="r2n2", choices=["r2n2", "none"], help="r2n2: search and refine within R2N2's camera distribution (calib.shape_poses.r2n2_options); none: the broad defaults of user photos (default: %(default)s)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a ShapePoseOptions field (JSON value), e.g. --set min_iou=0.6")
     ap.add_argument("--gt-shape", action="store_true", help="pose against the ground-truth voxels instead of the reconstruction (the estimator's upper bound)")
+    ap.add_argument("--aligned-prior-weights", type=float, nargs="*", default=[], metavar="W", help="also calibrated-shape with its prior at each LSMConfig.aligned_prior_blend_logit W")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
@@ -98,7 +104,7 @@ def main() -> int:
     u_route, c_route = get_route("uncalibrated"), get_route("calibrated")
     crop = tuple(int(v) for v in pre_crop(pre))
     names = dict(CATEGORIES)
-    routes = ["uncalibrated", "calibrated-shape", "calibrated-gt"]
+    routes = ["uncalibrated", "calibrated-shape", "calibrated-gt"] + [f"calibrated-shape+prior@{w:g}" for w in args.aligned_prior_weights]
     scores: dict[tuple[str, int], list[float]] = defaultdict(list)
     errors: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     per_cat: dict[tuple[str, int], list[float]] = defaultdict(list)
@@ -126,6 +132,20 @@ def main() -> int:
                 with inference_autocast(cal):
                     return c_route.forward(cal, sub, n).volume[0]
 
+            def with_prior(cams: Cameras, n: int, prior: torch.Tensor, w: float, sample: dict = sample, masks: torch.Tensor = masks) -> torch.Tensor:
+                """The calibrated model on shape-prior poses given that prior (ungated), its aligned weight ``w``."""
+                base = cal.config
+                cal.config = dataclasses.replace(base, aligned_prior_blend_logit=w)
+                try:
+                    with inference_autocast(cal):
+                        out = cal(
+                            sample["images"][:, :n], cams.K[None].float(), cams.R[None].float(), cams.t[None].float(), cams.size[None].float(),
+                            sample["grid_translate"], sample["grid_scale"], masks=masks[None, :n, None].float(), prior=prior[None].float(), gate_prior=False,
+                        )
+                finally:
+                    cal.config = base
+                return out.volume[0]
+
             def score(route: str, n: int, prob: torch.Tensor, gt: torch.Tensor = gt, tax: str = tax) -> None:
                 v = float(iou(prob[None], gt[None], thresholds=(0.3,))[0, 0])
                 scores[(route, n)].append(v)
@@ -143,12 +163,16 @@ def main() -> int:
                 if est is None:
                     failed[("calibrated-shape", n)] += 1
                     score("calibrated-shape", n, u_pred[n][0])
+                    for w in args.aligned_prior_weights:
+                        score(f"calibrated-shape+prior@{w:g}", n, u_pred[n][0])
                     continue
                 for k, v in pose_errors(est.cameras, gt_cams[:n]).items():
                     errors[n][k].extend(v)
                 errors[n]["silhouette_iou"].extend(est.confidence.tolist())
                 ambiguous[n].append(est.report["views_ambiguous"])
                 score("calibrated-shape", n, calibrated(est.cameras, n))
+                for w in args.aligned_prior_weights:
+                    score(f"calibrated-shape+prior@{w:g}", n, with_prior(est.cameras, n, u_pred[n][0], w))
     summary: dict = {
         "data": args.data,
         "subset": args.subset,
