@@ -40,25 +40,16 @@ def main() -> None:
     model, meta = load_checkpoint(args.checkpoint)
     if meta["route"] != args.route:
         raise SystemExit(f"checkpoint is of the {meta['route']} route, not {args.route}")
-    tuple_or_none = lambda x: tuple(x) if x is not None else None  # noqa: E731
-    changes = {
-        "prior_gate": args.prior_gate,
-        "prior_blend": tuple_or_none(args.prior_blend),
-        "prior_blend_containment": args.prior_blend_containment,
-        "hull_blend": tuple_or_none(args.hull_blend),
-        "hull_blend_level": args.hull_blend_level,
-        "prior_views": args.prior_views,
-        "hull_clip": tuple_or_none(args.hull_clip),
-        "prior_blend_logit": tuple_or_none(args.prior_blend_logit),
-        "aligned_prior_blend_logit": args.aligned_prior_blend_logit,
-        "silhouette_fill": tuple(bool(x) for x in args.silhouette_fill) if args.silhouette_fill is not None else None,
-    }
-    if any(v is not None for v in changes.values()):
+    from lsm_fusion.model import INFERENCE_CHOICES
+
+    # each inference choice has its option (dest = the LSMConfig field); lists become tuples, LSMConfig turns 0/1 fills into bools
+    changes = {k: tuple(v) if isinstance(v, list) else v for k in INFERENCE_CHOICES if (v := getattr(args, k)) is not None}
+    if changes:
         import dataclasses
 
         if args.route != "calibrated":
             raise SystemExit("--prior-gate, --prior-blend… and --hull-blend… are for calibrated models")
-        model.config = dataclasses.replace(model.config, **{k: v for k, v in changes.items() if v is not None})  # validated by LSMConfig
+        model.config = dataclasses.replace(model.config, **changes)  # validated by LSMConfig
         meta["model_config"] = model.config.to_dict()
     train_cfg = dict(meta.get("train_config", {}))
     for key in ("data", "out", "init_from"):  # keep no paths of the training machine

@@ -604,8 +604,8 @@ def use_int8_decoder(fast: nn.Module, ranges: dict[str, list[list[float]]]) -> i
     for name, (input_range, output_range) in ranges.items():
         parent, _, child = name.rpartition(".")
         owner = fast.get_submodule(parent)
-        names = [n for n, _ in owner.named_children()]
-        following = [m for m in list(owner.children())[names.index(child) + 1 :] if not isinstance(m, nn.Identity)]  # a folded BatchNorm is an Identity
+        children = [n for n, _ in owner.named_children()]
+        following = [m for m in list(owner.children())[children.index(child) + 1 :] if not isinstance(m, nn.Identity)]  # a folded BatchNorm is an Identity
         relu = bool(following) and isinstance(following[0], nn.ReLU)
         _replace(fast, name, lambda conv, i=input_range, o=output_range, r=relu: Int8ConvTranspose3d(conv, i, o, relu=r))
     return len(ranges)
