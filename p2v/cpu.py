@@ -20,7 +20,12 @@ through :func:`choices` and :func:`use_bf16`:
   anywhere measured: tens of seconds of compilation per view count);
 * ``int8_encoder_inference``: the image encoder in int8 (Pix2Vox++'s, the calibrated route's ResNet stem; :mod:`p2v.models.quantized`,
   oneDNN's kernels, fbgemm's where there are none), and with it the fusions, the decoder and the calibrated
-  route's 3-D convolutions where the checkpoint stores their ranges: where neither bf16 nor more fp32 FLOPs are to be had.
+  route's 3-D convolutions where the checkpoint stores their ranges: where neither bf16 nor more fp32 FLOPs are to be had;
+* ``keep_freed_memory_training``: glibc's malloc keeps freed memory for reuse during training
+  (:func:`keep_freed_memory`) instead of giving every large tensor its own mapping and unmapping it
+  when freed, so that a step does not fault in its activations' pages afresh (a 16 x 64 x 112 x 112
+  activation is 12,500 pages). An allocator matter rather than an ISA one: measured on AVX2
+  (Pix2Vox++/F stage 1, 2 cores: 12.5 -> 14.4 samples/s), on in every row.
 
 Overrides: ``precision`` arguments (``"auto"``, ``"fp32"``, ``"bf16"``, ``"int8"`` (inference:
 the int8 encoder, fp32 elsewhere), the commands' ``--precision``) and, process-wide, :func:`set_precision` or the environment variable
@@ -62,6 +67,7 @@ class CpuChoices:
     measured: str
     bf16_slowdown: float | None = None  # bf16 time / fp32 time where bf16 does not pay (measured)
     int8_encoder_inference: bool = False
+    keep_freed_memory_training: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -233,6 +239,48 @@ def _warn_slow_bf16(row: CpuChoices) -> None:
     print(f"warning: bf16 forced on a CPU of kind {row.kind}, where bf16 does not pay{slow}; see docs/performance.md", file=sys.stderr)
 
 
+# glibc's <malloc.h>: mallopt parameters; what its dynamic thresholds converge to in a process
+# that frees large blocks (the mapping threshold rises to at most 32 MiB, the trim one to twice it)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -3, -4
+_DEFAULT_TRIM_THRESHOLD, _DEFAULT_MMAP_THRESHOLD, _DEFAULT_MMAP_MAX = 64 * 2**20, 32 * 2**20, 65536
+
+
+@lru_cache(maxsize=1)
+def _glibc():
+    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+        return None
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return libc if hasattr(libc, "mallopt") else None
+    except OSError:
+        return None
+
+
+def keep_freed_memory(keep: bool = True) -> bool:
+    """Make glibc's malloc keep freed memory for reuse (``keep``) or return it to its defaults.
+
+    By default glibc gives every allocation above a threshold (at most 32 MiB) its own memory
+    mapping and unmaps it when it is freed, so every training step maps its large activations
+    afresh and the kernel zero-fills each of their pages on first touch; kept (``M_MMAP_MAX`` 0,
+    ``M_TRIM_THRESHOLD`` at its maximum) freed blocks are reused by the next step. Process-wide;
+    the resident memory then stays at its peak until the defaults are restored (``keep`` False:
+    the thresholds glibc's dynamic ones converge to, 32 MiB to map and 64 MiB to trim, and the
+    kept memory returned with ``malloc_trim``). Returns
+    whether it applied (glibc only; elsewhere nothing changes).
+    """
+    libc = _glibc()
+    if libc is None:
+        return False
+    if keep:
+        return bool(libc.mallopt(_M_TRIM_THRESHOLD, 2**31 - 1)) and bool(libc.mallopt(_M_MMAP_MAX, 0))
+    # Setting a threshold ends glibc's dynamic ones: set them to where those converge.
+    done = all(libc.mallopt(k, v) for k, v in ((_M_MMAP_MAX, _DEFAULT_MMAP_MAX), (_M_MMAP_THRESHOLD, _DEFAULT_MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, _DEFAULT_TRIM_THRESHOLD)))
+    libc.malloc_trim(0)  # what was kept goes back to the system (its pages are faulted in again when reused)
+    return done
+
+
 def cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo`` on Linux, else what platform reports)."""
     try:
@@ -278,6 +326,7 @@ __all__ = [
     "detected_kind",
     "requested_precision",
     "int8_available",
+    "keep_freed_memory",
     "set_precision",
     "use_bf16",
     "use_int8",

@@ -108,6 +108,11 @@ class Variant:
         cached: multi-view stage on the stage-2 cache (:mod:`p2v.train.cache`): the step
             reads decoded context grids instead of images and runs fusion + refiner only
             (what ``p2v train`` does in a frozen stage; the one-off decoding is not timed).
+        keep_freed_memory: glibc's malloc keeps freed memory for the next step
+            (:func:`p2v.cpu.keep_freed_memory`, as ``p2v train`` on CPUs); set around each of
+            the variant's steps, so variants with and without it interleave in one process
+            (switching back gives the kept memory back, so a kept variant that follows one
+            without first runs an untimed step: its timed steps are the steady state of training).
     """
 
     name: str
@@ -117,11 +122,14 @@ class Variant:
     loop_views: bool = False
     fused_adam: bool = False
     cached: bool = False
+    keep_freed_memory: bool = False
 
 
 VARIANTS = {
     "reference": Variant("reference", channels_last=False, loop_views=True),
     "fp32": Variant("fp32"),
+    "fp32_keep": Variant("fp32_keep", keep_freed_memory=True),
+    "fp32_cached_keep": Variant("fp32_cached_keep", cached=True, keep_freed_memory=True),
     "fp32_cl3d": Variant("fp32_cl3d", channels_last=False, channels_last_3d=True),
     "fp32_nchw": Variant("fp32_nchw", channels_last=False),
     "fp32_cached": Variant("fp32_cached", cached=True),
@@ -138,9 +146,11 @@ def auto_variant(stage_name: str) -> Variant:
     """What ``p2v train`` runs in this stage on this CPU (:mod:`p2v.cpu`): the multi-view stage on the cache."""
     from p2v.cpu import choices, use_bf16
 
-    row = choices("cuda" if torch.cuda.is_available() else "cpu")
-    bf16 = "all" if use_bf16("cuda" if torch.cuda.is_available() else "cpu", training=True) else "none"
-    return Variant("auto", row.channels_last_2d_training, row.channels_last_3d_training, bf16, cached=stage_name == "multi-view")
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    row = choices(device)
+    bf16 = "all" if use_bf16(device, training=True) else "none"
+    keep = device == "cpu" and row.keep_freed_memory_training
+    return Variant("auto", row.channels_last_2d_training, row.channels_last_3d_training, bf16, cached=stage_name == "multi-view", keep_freed_memory=keep)
 
 
 VARIANTS["auto"] = Variant("auto")  # replaced per stage by auto_variant()
@@ -257,22 +267,34 @@ def bench_throughput(
     """
     from tqdm import tqdm
 
+    from p2v.cpu import keep_freed_memory
+
     trainers = {v: Trainer(VARIANTS[v], stage_name, 32, "F", device, max_views) for v in variants}
     cycle = (1,) if stage_name == "single-view" else MULTI_VIEW_CYCLE[:max_views]
     batch = synthetic_batch(batch_size, max(cycle), 32, device)
     for tr in trainers.values():  # warm-up: oneDNN primitive creation, allocator
+        keep_freed_memory(tr.variant.keep_freed_memory)
         for v in sorted({cycle[0], cycle[-1]}):
             tr.step(batch, v)
     times: dict[str, list[float]] = {v: [] for v in variants}
     views_seen: dict[str, int] = {v: 0 for v in variants}
     n = steps * len(cycle) if len(cycle) > 1 else steps
+    keep_freed_memory(False)
+    kept = False
     for i in tqdm(range(n), desc=f"train {stage_name}", disable=not progress, leave=False):
         views = cycle[i % len(cycle)]
         for v, tr in trainers.items():
+            if tr.variant.keep_freed_memory and not kept:  # steady state: the kept heap was given back since
+                keep_freed_memory(True)
+                tr.step(batch, views)  # untimed: grows the heap again
+            elif kept and not tr.variant.keep_freed_memory:
+                keep_freed_memory(False)
+            kept = tr.variant.keep_freed_memory
             t0 = CLOCK()
             tr.step(batch, views)
             times[v].append(CLOCK() - t0)
             views_seen[v] += views
+    keep_freed_memory(False)
     out: dict[str, Any] = {"batch_size": batch_size, "views_per_step": list(cycle), "timed_steps": n}
     out["auto_variant"] = vars(auto_variant(stage_name))
     for v in variants:
@@ -459,8 +481,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3, help="timed single-view steps per variant")
     ap.add_argument("--cycles", type=int, default=1, help="timed multi-view cycles (of 1..max-views views, one step each) per variant")
     ap.add_argument("--max-views", type=int, default=5, help="multi-view stage: 1..max-views views per batch (p2v train's default 5)")
-    single = ["reference", "auto", "fp32", "fp32_cl3d", "fp32_nchw", "bf16_all", "bf16_encoder"]
-    multi = ["reference", "auto", "fp32", "fp32_cached", "bf16_all", "bf16_frozen", "bf16_cached"]
+    single = ["reference", "auto", "fp32", "fp32_keep", "fp32_cl3d", "fp32_nchw", "bf16_all", "bf16_encoder"]
+    multi = ["reference", "auto", "fp32", "fp32_cached", "fp32_cached_keep", "bf16_all", "bf16_frozen", "bf16_cached"]
     ap.add_argument("--variants", nargs="+", default=None, choices=sorted(VARIANTS), help=f"single-view stage variants (default {single})")
     ap.add_argument("--multi-view-variants", nargs="+", default=None, choices=sorted(VARIANTS), help=f"default {multi}")
     ap.add_argument("--stages", nargs="+", default=["single-view", "multi-view"], choices=["single-view", "multi-view"])

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import platform
+import sys
 
 import pytest
 import torch
@@ -129,3 +132,48 @@ def test_a_decay_outside_zero_to_one_is_a_one_line_error(tmp_path, capsys):
     assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--ema", "1.5"]) != 0
     err = capsys.readouterr().err.strip()
     assert "--ema" in err and len(err.splitlines()) == 1 and not (tmp_path / "run").exists()
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="glibc's malloc")
+def test_kept_freed_memory_is_reused_then_given_back():
+    """Kept: a freed 64 MiB tensor's pages stay resident for the next one (no page faults);
+    by default, and once the defaults are restored, they go back to the system."""
+    from p2v.cpu import keep_freed_memory
+
+    def alloc_free() -> tuple[float, float]:
+        t = torch.ones(16 * 2**20)  # 64 MiB, every page touched
+        held = _rss_mb()
+        del t
+        return held, _rss_mb()
+
+    held, freed = alloc_free()
+    assert held - freed > 56, "by default a large tensor's memory is unmapped when it is freed"
+    try:
+        assert keep_freed_memory(True)
+        alloc_free()
+        held, freed = alloc_free()
+        assert held - freed < 8, f"kept: the free returned {held - freed:.0f} MiB"
+    finally:
+        assert keep_freed_memory(False)
+    assert freed - _rss_mb() > 48, "restoring the defaults gives the kept memory back"
+    held, freed = alloc_free()
+    assert held - freed > 56, "and large blocks are unmapped again"
+
+
+def test_trainer_keeps_freed_memory_as_the_cpu_row_says_and_restores(tiny_root, tmp_path, train_config, monkeypatch):
+    import p2v.train.loop as loop
+    from p2v.train import Stage, train
+
+    calls: list[bool] = []
+    monkeypatch.setattr(loop, "keep_freed_memory", lambda keep=True: calls.append(keep) or True)
+    one = dict(steps_per_epoch=1, categories=["02933112"], stages=[Stage("single-view", 1, 1, False, False)])
+    train(train_config(tiny_root, tmp_path / "a", **one), progress=False)
+    assert calls == [True, False] == [loop.cpu_choices("cpu").keep_freed_memory_training, False]
+    calls.clear()
+    train(train_config(tiny_root, tmp_path / "b", keep_freed_memory=False, **one), progress=False)
+    assert calls == []

@@ -61,6 +61,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         " bf16 is 17x slower there), or a GPU with bf16; fp32; bf16 (forced, with a warning where it is slower). See docs/performance.md",
     )
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="--bf16 = --precision auto, --no-bf16 = --precision fp32")
+    p.add_argument(
+        "--keep-freed-memory", action=argparse.BooleanOptionalAction, default=None,
+        help="CPU: the C allocator keeps freed memory for the next step instead of returning it (no page faults on fresh activations; "
+        "default: the CPU kind's measured choice). See docs/performance.md",
+    )
     p.add_argument("--random-yaw", action="store_true", help="calibrated route: rotate each scene by a random yaw (cameras + voxels)")
     p.add_argument("--categories", help="comma-separated synset ids to train on")
     p.add_argument("--max-objects-per-category", type=int)
@@ -142,6 +147,7 @@ def config_from_args(args: argparse.Namespace):
         prior_model=args.prior_model if args.route == "calibrated" and args.prior_input else None,
         prior_dropout=args.prior_dropout,
         ema_decay=args.ema,
+        keep_freed_memory=args.keep_freed_memory,
     )
 
 

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from p2v.cpu import choices as cpu_choices
+from p2v.cpu import keep_freed_memory
 from p2v.errors import P2VError
 from p2v.models.inference import bf16_supported, to_channels_last
 from p2v.train.config import Stage, TrainConfig
@@ -154,9 +155,15 @@ def train(
     if start_epoch >= cfg.stages[start_stage].epochs:
         start_stage, start_epoch, resume_state = start_stage + 1, 0, None
     run.global_epoch = sum(s.epochs for s in cfg.stages[:start_stage]) + start_epoch
-    for si in range(start_stage, len(cfg.stages)):
-        resumed = si == start_stage
-        _run_stage(run, si, start_epoch if resumed else 0, resume_state if resumed else None, progress)
+    keep = run.device.type == "cpu" and (cpu_choices(run.device).keep_freed_memory_training if cfg.keep_freed_memory is None else cfg.keep_freed_memory)
+    kept = keep and keep_freed_memory(True)  # no page faults on every step's fresh activations (p2v.cpu)
+    try:
+        for si in range(start_stage, len(cfg.stages)):
+            resumed = si == start_stage
+            _run_stage(run, si, start_epoch if resumed else 0, resume_state if resumed else None, progress)
+    finally:
+        if kept:
+            keep_freed_memory(False)
     if run.ranks.distributed:
         import torch.distributed as dist
 
