@@ -25,7 +25,7 @@ through :func:`choices` and :func:`use_bf16`:
   (:func:`keep_freed_memory`) instead of giving every large tensor its own mapping and unmapping it
   when freed, so that a step does not fault in its activations' pages afresh (a 16 x 64 x 112 x 112
   activation is 12,500 pages). An allocator matter rather than an ISA one: measured on AVX2
-  (Pix2Vox++/F stage 1, 2 cores: 12.5 -> 14.4 samples/s), on in every row.
+  (Pix2Vox++/F stage 1, 2 cores: 14.0 -> 15.0 samples/s; stage 2 on the cache 3.8 -> 4.7), on in every row.
 
 Overrides: ``precision`` arguments (``"auto"``, ``"fp32"``, ``"bf16"``, ``"int8"`` (inference:
 the int8 encoder, fp32 elsewhere), the commands' ``--precision``) and, process-wide, :func:`set_precision` or the environment variable

@@ -111,8 +111,10 @@ class Variant:
         keep_freed_memory: glibc's malloc keeps freed memory for the next step
             (:func:`p2v.cpu.keep_freed_memory`, as ``p2v train`` on CPUs); set around each of
             the variant's steps, so variants with and without it interleave in one process
-            (switching back gives the kept memory back, so a kept variant that follows one
-            without first runs an untimed step: its timed steps are the steady state of training).
+            (switching back gives the kept memory back, so a kept variant first runs an untimed
+            step after each such switch: its timed steps are the steady state of training).
+        batch_split: the batch in this many slices, forward and backward side by side on
+            threads (:mod:`p2v.train.split`, ``p2v train --batch-split``; BatchNorm per slice).
     """
 
     name: str
@@ -123,13 +125,16 @@ class Variant:
     fused_adam: bool = False
     cached: bool = False
     keep_freed_memory: bool = False
+    batch_split: int = 1
 
 
 VARIANTS = {
     "reference": Variant("reference", channels_last=False, loop_views=True),
     "fp32": Variant("fp32"),
     "fp32_keep": Variant("fp32_keep", keep_freed_memory=True),
+    "fp32_keep_split2": Variant("fp32_keep_split2", keep_freed_memory=True, batch_split=2),
     "fp32_cached_keep": Variant("fp32_cached_keep", cached=True, keep_freed_memory=True),
+    "fp32_cached_keep_split2": Variant("fp32_cached_keep_split2", cached=True, keep_freed_memory=True, batch_split=2),
     "fp32_cl3d": Variant("fp32_cl3d", channels_last=False, channels_last_3d=True),
     "fp32_nchw": Variant("fp32_nchw", channels_last=False),
     "fp32_cached": Variant("fp32_cached", cached=True),
@@ -228,6 +233,11 @@ class Trainer:
             self.stage = Stage("multi-view", 1, max_views, fusion=True, freeze_encoder_decoder=True)
         params = set_stage_mode(self.model, self.stage)
         self.opt = torch.optim.Adam(params, lr=1e-3, betas=(0.9, 0.999), fused=True if variant.fused_adam else None)
+        self.splitter = None
+        if variant.batch_split > 1:
+            from p2v.train.split import BatchSplitter
+
+            self.splitter = BatchSplitter(variant.batch_split)
 
     def step(self, batch: dict[str, Tensor], views: int) -> float:
         from p2v.train import autocast
@@ -239,6 +249,11 @@ class Trainer:
                     self._context = self.model.encode_decode(batch["images"].flatten(0, 1))[1].float().unflatten(0, (b, v)).half()
             batch = {"context": self._context.float(), "voxels": batch["voxels"]}  # read back per step, as CachedViews does
         use_all = self.variant.bf16 == "all"
+        if self.splitter is not None:
+            self.opt.zero_grad(set_to_none=True)
+            loss = self.splitter.forward_backward(self.route, self.model, batch, views, self.device, use_all)
+            self.opt.step()
+            return float(loss)
         with autocast(self.device, use_all):
             if self.variant.loop_views:
                 loss = loop_forward_loss(self.model, batch["images"], batch["voxels"], views)
@@ -280,16 +295,19 @@ def bench_throughput(
     views_seen: dict[str, int] = {v: 0 for v in variants}
     n = steps * len(cycle) if len(cycle) > 1 else steps
     keep_freed_memory(False)
-    kept = False
+    kept, warm = False, set()
     for i in tqdm(range(n), desc=f"train {stage_name}", disable=not progress, leave=False):
         views = cycle[i % len(cycle)]
         for v, tr in trainers.items():
-            if tr.variant.keep_freed_memory and not kept:  # steady state: the kept heap was given back since
+            if kept and not tr.variant.keep_freed_memory:
+                keep_freed_memory(False)  # gives back what every kept variant kept (all threads' heaps)
+                warm.clear()
+            elif tr.variant.keep_freed_memory and not kept:
                 keep_freed_memory(True)
-                tr.step(batch, views)  # untimed: grows the heap again
-            elif kept and not tr.variant.keep_freed_memory:
-                keep_freed_memory(False)
             kept = tr.variant.keep_freed_memory
+            if kept and v not in warm:  # steady state: its kept memory was given back since its last step
+                tr.step(batch, views)  # untimed: grows the heap(s) again
+                warm.add(v)
             t0 = CLOCK()
             tr.step(batch, views)
             times[v].append(CLOCK() - t0)
@@ -481,8 +499,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3, help="timed single-view steps per variant")
     ap.add_argument("--cycles", type=int, default=1, help="timed multi-view cycles (of 1..max-views views, one step each) per variant")
     ap.add_argument("--max-views", type=int, default=5, help="multi-view stage: 1..max-views views per batch (p2v train's default 5)")
-    single = ["reference", "auto", "fp32", "fp32_keep", "fp32_cl3d", "fp32_nchw", "bf16_all", "bf16_encoder"]
-    multi = ["reference", "auto", "fp32", "fp32_cached", "fp32_cached_keep", "bf16_all", "bf16_frozen", "bf16_cached"]
+    single = ["reference", "auto", "fp32", "fp32_keep", "fp32_keep_split2", "fp32_cl3d", "fp32_nchw", "bf16_all", "bf16_encoder"]
+    multi = ["reference", "auto", "fp32", "fp32_cached", "fp32_cached_keep", "fp32_cached_keep_split2", "bf16_all", "bf16_frozen", "bf16_cached"]
     ap.add_argument("--variants", nargs="+", default=None, choices=sorted(VARIANTS), help=f"single-view stage variants (default {single})")
     ap.add_argument("--multi-view-variants", nargs="+", default=None, choices=sorted(VARIANTS), help=f"default {multi}")
     ap.add_argument("--stages", nargs="+", default=["single-view", "multi-view"], choices=["single-view", "multi-view"])

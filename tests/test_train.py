@@ -166,7 +166,7 @@ def test_kept_freed_memory_is_reused_then_given_back():
 
 
 def test_trainer_keeps_freed_memory_as_the_cpu_row_says_and_restores(tiny_root, tmp_path, train_config, monkeypatch):
-    import p2v.train.loop as loop
+    from p2v.train import loop
     from p2v.train import Stage, train
 
     calls: list[bool] = []
@@ -177,3 +177,48 @@ def test_trainer_keeps_freed_memory_as_the_cpu_row_says_and_restores(tiny_root, 
     calls.clear()
     train(train_config(tiny_root, tmp_path / "b", keep_freed_memory=False, **one), progress=False)
     assert calls == []
+
+
+def test_batch_split_accumulates_the_whole_batch_gradient():
+    """Slices side by side on threads (p2v.train.split) give the gradient and loss of one
+    backward over the whole batch, wherever BatchNorm does not see the batch (eval-mode BN here;
+    in training it normalises per slice), including an odd batch in unequal slices."""
+    from p2v.models import build_model
+    from p2v.routes import get_route
+    from p2v.train.split import BatchSplitter, batch_slices
+
+    torch.manual_seed(0)
+    model = build_model("F", 32).train()
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+    route = get_route("uncalibrated")
+    g = torch.Generator().manual_seed(1)
+    batch = {"images": torch.randn(3, 1, 3, 224, 224, generator=g), "voxels": (torch.rand(3, 32, 32, 32, generator=g) < 0.3).float(), "tag": "shared"}
+    assert [(s["images"].shape[0], n, s["tag"]) for s, n in batch_slices(batch, 2)] == [(2, 2, "shared"), (1, 1, "shared")]
+    loss = route.forward(model, batch, 1, with_loss=True).loss
+    loss.backward()
+    ref = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+    model.zero_grad(set_to_none=True)
+    splitter = BatchSplitter(2, 1)
+    try:
+        split_loss = splitter.forward_backward(route, model, batch, 1, torch.device("cpu"), False)
+    finally:
+        splitter.close()
+    assert torch.allclose(split_loss, loss.detach(), rtol=1e-5)
+    got = {k: p.grad for k, p in model.named_parameters() if p.grad is not None}
+    assert got.keys() == ref.keys() and len(ref) > 10
+    for k, want in ref.items():
+        assert torch.allclose(got[k], want, rtol=1e-3, atol=1e-6), k
+
+
+def test_trainer_runs_a_split_batch_and_refuses_a_bad_split(tiny_root, tmp_path, train_config, capsys):
+    from p2v.cli import main
+    from p2v.train import Stage, train
+
+    one = dict(steps_per_epoch=2, categories=["02933112"], stages=[Stage("single-view", 1, 1, False, False)], batch_size=2)
+    summary = train(train_config(tiny_root, tmp_path / "a", batch_split=2, **one), progress=False)
+    assert summary["samples_seen"] == 4 and (tmp_path / "a" / "last.json").exists()
+    assert main(["train", "--data", str(tiny_root), "--out", str(tmp_path / "b"), "--batch-split", "0"]) != 0
+    err = capsys.readouterr().err.strip()
+    assert "--batch-split" in err and len(err.splitlines()) == 1 and not (tmp_path / "b").exists()

@@ -62,6 +62,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="--bf16 = --precision auto, --no-bf16 = --precision fp32")
     p.add_argument(
+        "--batch-split", type=int, default=1, metavar="N",
+        help="each step's batch in N slices, forward and backward side by side on threads of cores/N torch threads each (faster on few-core CPUs; "
+        "BatchNorm then normalises over each slice, as DataParallel does; default 1). See docs/performance.md",
+    )
+    p.add_argument(
         "--keep-freed-memory", action=argparse.BooleanOptionalAction, default=None,
         help="CPU: the C allocator keeps freed memory for the next step instead of returning it (no page faults on fresh activations; "
         "default: the CPU kind's measured choice). See docs/performance.md",
@@ -117,8 +122,8 @@ def config_from_args(args: argparse.Namespace):
             hull_levels=tuple(args.hull_levels),
             **(inference_choices(args.inference_choices) if args.inference_choices else {}),
         ).to_dict()
-    if args.max_views < 1 or args.batch_size < 1:
-        raise P2VError("--max-views and --batch-size must be at least 1")
+    if args.max_views < 1 or args.batch_size < 1 or args.batch_split < 1:
+        raise P2VError("--max-views, --batch-size and --batch-split must be at least 1")
     if not 0.0 <= args.ema < 1.0:
         raise P2VError(f"--ema is the weight average's decay per step, in [0, 1) (e.g. 0.99; 0: off), got {args.ema}")
     return TrainConfig(
@@ -148,6 +153,7 @@ def config_from_args(args: argparse.Namespace):
         prior_dropout=args.prior_dropout,
         ema_decay=args.ema,
         keep_freed_memory=args.keep_freed_memory,
+        batch_split=args.batch_split,
     )
 
 

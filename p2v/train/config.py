@@ -39,6 +39,7 @@ class TrainConfig:
     bf16: bool = True  # bf16 autocast where the device has bf16 (AVX-512/AMX CPU, GPU): 2.4x fp32 here, same IoU (scripts/bench_train.py)
     dtype: str = "float32"  # "float64": weights and data in double (exact comparisons of runs, ~2.5x slower on CPU)
     channels_last: bool = True
+    batch_split: int = 1  # > 1: each step's batch in this many slices, forward and backward side by side on threads (p2v.train.split; BatchNorm per slice)
     keep_freed_memory: bool | None = None  # CPU: malloc keeps freed memory for the next step (p2v.cpu.keep_freed_memory); None: the CPU kind's choice
     random_yaw: bool = False  # calibrated route: rotate each scene about +Y (cameras + voxels)
     val_views: int = 0  # views for validation (0: the stage's max_views)

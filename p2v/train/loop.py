@@ -135,6 +135,7 @@ class _Run:
     curve: list[dict[str, Any]]
     history: list[dict[str, Any]] = field(default_factory=list)
     global_epoch: int = 0
+    splitter: Any = None  # p2v.train.split.BatchSplitter with cfg.batch_split > 1
 
     @property
     def leg(self) -> int:
@@ -157,6 +158,10 @@ def train(
     run.global_epoch = sum(s.epochs for s in cfg.stages[:start_stage]) + start_epoch
     keep = run.device.type == "cpu" and (cpu_choices(run.device).keep_freed_memory_training if cfg.keep_freed_memory is None else cfg.keep_freed_memory)
     kept = keep and keep_freed_memory(True)  # no page faults on every step's fresh activations (p2v.cpu)
+    if cfg.batch_split > 1:
+        from p2v.train.split import BatchSplitter
+
+        run.splitter = BatchSplitter(cfg.batch_split)
     try:
         for si in range(start_stage, len(cfg.stages)):
             resumed = si == start_stage
@@ -164,6 +169,8 @@ def train(
     finally:
         if kept:
             keep_freed_memory(False)
+        if run.splitter is not None:
+            run.splitter.close()
     if run.ranks.distributed:
         import torch.distributed as dist
 
@@ -207,6 +214,10 @@ def _start(cfg: TrainConfig, device, backbone_weights: str | None) -> tuple[_Run
     loaded = _load_start(cfg, out, model, ranks, backbone_weights)
     if ranks.is_main and loaded["resumed"]:
         print(f"resuming from {out / 'last'}.json: stage {loaded['start_stage']}, epoch {loaded['start_epoch']}")
+    if cfg.batch_split > 1 and ranks.distributed:
+        raise P2VError("--batch-split is for one process (threads of one CPU); under torchrun every rank takes its share of the batch already")
+    if cfg.batch_split > 1 and cfg.batch_size < cfg.batch_split:
+        raise P2VError(f"--batch-split {cfg.batch_split} needs a batch of at least as many samples (--batch-size {cfg.batch_size})")
     if ranks.distributed:
         model = sync_batchnorm(model, device)
         broadcast_module_state(model, ranks)
@@ -467,18 +478,22 @@ def _run_epoch(
         batch = as_model_dtype(to_device(batch, run.device), run.model)
         if cfg.random_yaw and run.route.needs_cameras:
             batch = yaw_augment(batch, shared_seed)
-        with autocast(run.device, run.use_bf16):
-            res = run.route.forward(net, batch, views, with_loss=True)
         opt.zero_grad(set_to_none=True)
-        res.loss.backward()
+        if run.splitter is not None:  # the batch in slices, one thread each (p2v.train.split)
+            loss = run.splitter.forward_backward(run.route, net, batch, views, run.device, run.use_bf16)
+        else:
+            with autocast(run.device, run.use_bf16):
+                res = run.route.forward(net, batch, views, with_loss=True)
+            res.loss.backward()
+            loss = res.loss.detach()
         opt.step()
         if ema is not None:
             ema.update_parameters(unwrap(run.model))
         b = batch["voxels"].shape[0]
         seen += b
-        loss_sum += float(res.loss.detach()) * b
+        loss_sum += float(loss) * b
         bar.update(1)
-        bar.set_postfix(loss=f"{float(res.loss.detach()):.4f}", views=views)
+        bar.set_postfix(loss=f"{float(loss):.4f}", views=views)
     bar.close()
     loss_sum, seen = all_reduce_sum([loss_sum, float(seen)], ranks)
     return loss_sum / max(seen, 1.0), seen, time.perf_counter() - t0
