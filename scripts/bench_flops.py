@@ -140,6 +140,12 @@ def calibrated_setting(batch_size: int, views: int) -> tuple[torch.nn.Module, Ca
         "grid_scale": torch.ones(batch_size),
         "voxels": (torch.rand(batch_size, 32, 32, 32, generator=g) < 0.2).float(),
     }
+    if cfg.get("silhouette_input") or cfg.get("hull_input"):  # the bundled model takes the views' silhouettes
+        yy, xx = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+        disc = (((yy - size / 2) ** 2 + (xx - size / 2) ** 2) < (size / 3) ** 2).float()
+        batch["masks"] = disc.expand(batch_size, views, 1, size, size).contiguous()
+    if cfg.get("prior_input"):  # and the uncalibrated prior (made outside the step, as p2v train's PriorRoute does)
+        batch["prior"] = torch.rand(batch_size, 32, 32, 32, generator=g)
     return model, lambda: route.forward(model, batch, views, with_loss=True).loss
 
 
@@ -158,7 +164,8 @@ def count(model: torch.nn.Module, loss_fn: Callable[[], torch.Tensor], batch_siz
 
 
 def time_steps(model: torch.nn.Module, loss_fn: Callable[[], torch.Tensor], steps: int, batch_size: int) -> dict[str, Any]:
-    """Median seconds of a training step (bf16 autocast where the CPU has it, Adam), after a warm-up step."""
+    """Median seconds of a training step (bf16 autocast where the CPU has it, Adam; freed memory
+    kept where ``p2v train`` keeps it), after a warm-up step."""
     from p2v.train import autocast, bf16_supported
 
     device = torch.device("cpu")
@@ -226,6 +233,10 @@ def main() -> int:
         "settings": [],
     }
     if args.time_steps:
+        from p2v.cpu import choices, keep_freed_memory
+
+        # freed memory kept where p2v train keeps it (p2v.cpu)
+        result["keep_freed_memory"] = choices("cpu").keep_freed_memory_training and keep_freed_memory(True)
         result["peak"] = peak(bf16_supported(torch.device("cpu"), training=True))
         print(f"peak convolution GFLOP/s (forward + backward): {result['peak']['gflop_per_s']:.1f}", flush=True)
     for name, views, target, make in settings:
