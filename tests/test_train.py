@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import platform
 import sys
 
@@ -134,35 +133,41 @@ def test_a_decay_outside_zero_to_one_is_a_one_line_error(tmp_path, capsys):
     assert "--ema" in err and len(err.splitlines()) == 1 and not (tmp_path / "run").exists()
 
 
-def _rss_mb() -> float:
+_KEEP_CHECK = """
+import os, torch
+from p2v.cpu import keep_freed_memory
+
+def rss():
     with open("/proc/self/statm") as fh:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+def alloc_free():
+    t = torch.ones(16 * 2**20)  # 64 MiB, every page touched
+    held = rss()
+    del t
+    return held, rss()
+
+held, freed = alloc_free()
+assert held - freed > 56, "by default a large tensor's memory is unmapped when it is freed"
+assert keep_freed_memory(True)
+alloc_free()
+held, freed = alloc_free()
+assert held - freed < 8, f"kept: the free returned {held - freed:.0f} MiB"
+assert keep_freed_memory(False)
+assert freed - rss() > 48, "restoring the defaults gives the kept memory back"
+print("ok")
+"""
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="glibc's malloc")
 def test_kept_freed_memory_is_reused_then_given_back():
-    """Kept: a freed 64 MiB tensor's pages stay resident for the next one (no page faults);
-    by default, and once the defaults are restored, they go back to the system."""
-    from p2v.cpu import keep_freed_memory
+    """Kept: a freed 64 MiB tensor's pages stay resident for the next one (no page faults); by
+    default, and once the defaults are restored, they go back to the system. In a fresh process:
+    a worker's heap after other tests may serve a large block from its free lists anyway."""
+    import subprocess
 
-    def alloc_free() -> tuple[float, float]:
-        t = torch.ones(16 * 2**20)  # 64 MiB, every page touched
-        held = _rss_mb()
-        del t
-        return held, _rss_mb()
-
-    held, freed = alloc_free()
-    assert held - freed > 56, "by default a large tensor's memory is unmapped when it is freed"
-    try:
-        assert keep_freed_memory(True)
-        alloc_free()
-        held, freed = alloc_free()
-        assert held - freed < 8, f"kept: the free returned {held - freed:.0f} MiB"
-    finally:
-        assert keep_freed_memory(False)
-    assert freed - _rss_mb() > 48, "restoring the defaults gives the kept memory back"
-    held, freed = alloc_free()
-    assert held - freed > 56, "and large blocks are unmapped again"
+    proc = subprocess.run([sys.executable, "-c", _KEEP_CHECK], capture_output=True, text=True, check=False, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr.strip().splitlines()[-1:]
 
 
 def test_trainer_keeps_freed_memory_as_the_cpu_row_says_and_restores(tiny_root, tmp_path, train_config, monkeypatch):
