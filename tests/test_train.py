@@ -171,8 +171,7 @@ def test_kept_freed_memory_is_reused_then_given_back():
 
 
 def test_trainer_keeps_freed_memory_as_the_cpu_row_says_and_restores(tiny_root, tmp_path, train_config, monkeypatch):
-    from p2v.train import loop
-    from p2v.train import Stage, train
+    from p2v.train import Stage, loop, train
 
     calls: list[bool] = []
     monkeypatch.setattr(loop, "keep_freed_memory", lambda keep=True: calls.append(keep) or True)
