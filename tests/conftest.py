@@ -22,6 +22,16 @@ def _threads() -> int:
 
 torch.set_num_threads(_threads())
 
+# The files of the longest tests (the trainer learning two cabinets, DDP against one process,
+# SIGKILL and resume) are scheduled first: under --dist loadfile a file runs on one worker, and
+# one collected late runs alone at the end while the other worker idles.
+SLOW_FILES_FIRST = ("test_train.py", "test_ddp.py", "test_train_stages.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: within a file, and the other files, as collected
+
 
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory) -> dict[str, Path]:
