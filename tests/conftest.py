@@ -33,6 +33,29 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: within a file, and the other files, as collected
 
 
+def _load_script(name: str):
+    """``scripts/NAME.py`` as a module (``scripts/`` on the path while it loads: the scripts import benchlib beside them)."""
+    import importlib.util
+    import sys
+
+    scripts = str(Path(__file__).resolve().parents[1] / "scripts")
+    sys.path.insert(0, scripts)
+    try:
+        spec = importlib.util.spec_from_file_location(f"_script_{name}", Path(scripts) / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # dataclasses look their module up
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(scripts)
+    return module
+
+
+@pytest.fixture
+def load_script():
+    """:func:`_load_script`: ``load_script("bench_train")`` is scripts/bench_train.py as a module."""
+    return _load_script
+
+
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory) -> dict[str, Path]:
     """Untrained but complete checkpoints of both routes (small LSM to keep the tests fast)."""

@@ -2,40 +2,22 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
 
-
-def _script(name: str):
-    sys.path.insert(0, str(ROOT / "scripts"))  # the scripts import benchlib beside them
-    try:
-        spec = importlib.util.spec_from_file_location(f"_bench_{name}", ROOT / "scripts" / f"{name}.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module  # dataclasses look their module up
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(ROOT / "scripts"))
-    return module
-
-
-def test_bench_flops_counts_every_setting_with_the_bundled_inputs():
+def test_bench_flops_counts_every_setting_with_the_bundled_inputs(load_script):
     """The calibrated setting feeds the bundled model what it takes (silhouettes, a prior)."""
-    flops = _script("bench_flops")
+    flops = load_script("bench_flops")
     f1 = flops.count(*flops.uncalibrated_setting("single-view", 1, 1), 1)
     cal = flops.count(*flops.calibrated_setting(1, 1), 1)
     assert 7.0 < f1["gflop_per_sample"] < 9.0  # Pix2Vox++/F stage 1: 7.96 GFLOP
     assert cal["gflop_per_sample"] > f1["gflop_per_sample"]
 
 
-def test_bench_train_variants_step_alike():
+def test_bench_train_variants_step_alike(load_script):
     """Kept memory and the split batch are the same training step: from the same weights and
     batch (BatchNorm in eval mode so that slices and batch normalise alike) the same loss."""
-    train = _script("bench_train")
+    train = load_script("bench_train")
     batch = train.synthetic_batch(2, 1, 32, torch.device("cpu"))
     losses = {}
     for name in ("fp32", "fp32_keep", "fp32_keep_split2"):

@@ -462,21 +462,10 @@ def test_hull_blend_averages_the_hull_in_where_the_prior_is_not():
     assert one_view.hull_blended is None  # weight 0 at one view
 
 
-def _bench_prior_gate():
-    """scripts/bench_prior_gate.py as a module (its choosers on synthetic records)."""
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location("bench_prior_gate", Path(__file__).resolve().parents[1] / "scripts" / "bench_prior_gate.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_bench_prior_gate_chooses_the_hull_weight_where_the_prior_is_not_averaged_in():
+def test_bench_prior_gate_chooses_the_hull_weight_where_the_prior_is_not_averaged_in(load_script):
     """scripts/bench_prior_gate.py: on records where averaging with the hull helps the objects that
     contradict the prior (and would hurt the others), the hull weight is chosen for those alone."""
-    bpg = _bench_prior_gate()
+    bpg = load_script("bench_prior_gate")
     hw = bpg.HULL_BLEND_GRID
 
     def rec(containment, without, hull_gain):
@@ -558,8 +547,8 @@ def test_silhouette_fill_makes_the_output_explain_every_silhouette_last():
     torch.testing.assert_close(torch.sigmoid(out.logits), out.volume, atol=1e-4, rtol=1e-3)
 
 
-def test_bench_prior_gate_chooses_the_fill_with_the_clip_jointly():
-    bpg = _bench_prior_gate()
+def test_bench_prior_gate_chooses_the_fill_with_the_clip_jointly(load_script):
+    bpg = load_script("bench_prior_gate")
     grid = np.array(bpg.CLIP_GRID)
     records = [
         {"views": {1: {"clip": list(0.5 + 0.1 * grid), "clip_fill": list(0.45 + 0.1 * grid)}, 8: {"clip": list(0.8 - 0.2 * (grid - 0.3) ** 2), "clip_fill": list(0.82 - 0.2 * (grid - 0.6) ** 2)}}}
@@ -573,8 +562,8 @@ def test_bench_prior_gate_chooses_the_fill_with_the_clip_jointly():
     assert s[8]["fill"] and s[8]["final"] == s[8]["final_filled"] == pytest.approx(0.82) and s[8]["final_no_fill"] == pytest.approx(0.8 - 0.2 * 0.09)
 
 
-def test_bench_prior_gate_chooses_the_hull_clip_last_and_spreads_weights_over_view_counts():
-    bpg = _bench_prior_gate()
+def test_bench_prior_gate_chooses_the_hull_clip_last_and_spreads_weights_over_view_counts(load_script):
+    bpg = load_script("bench_prior_gate")
     grid = np.array(bpg.CLIP_GRID)
     records = [{"views": {1: {"clip": list(0.5 + 0.1 * grid)}, 8: {"clip": list(0.8 - 0.2 * (grid - 0.3) ** 2)}}} for _ in range(3)]
     assert bpg.choose_clip(records, [1, 8]) == {1: 1.0, 8: 0.3}
@@ -636,8 +625,8 @@ def test_aligned_prior_blend_logit_raises_the_priors_weight_only_for_cameras_ali
     torch.testing.assert_close(aligned.volume, torch.sigmoid(0.4 * odds(raw.volume) + 0.6 * odds(prior)), atol=1e-5, rtol=1e-4)
 
 
-def test_bench_prior_gate_chooses_logits_where_they_average_better():
-    bpg = _bench_prior_gate()
+def test_bench_prior_gate_chooses_logits_where_they_average_better(load_script):
+    bpg = load_script("bench_prior_gate")
     grid = np.array(bpg.BLEND_GRID)
 
     def rec(v_best_logit: bool):
@@ -657,8 +646,8 @@ def test_bench_prior_gate_chooses_logits_where_they_average_better():
     assert bpg.choose(old, [1, 2])["blend"]["space"] == {"1": "probability", "2": "probability"}  # older records: probabilities only
 
 
-def test_bench_prior_gate_pools_several_select_sets_with_a_cap_each():
-    bpg = _bench_prior_gate()
+def test_bench_prior_gate_pools_several_select_sets_with_a_cap_each(load_script):
+    bpg = load_script("bench_prior_gate")
     assert bpg.select_sets(["data/mix:val", "data/val_clusters"], [3, 16]) == [("data/mix", "val", 3), ("data/val_clusters", "val", 16)]
     assert bpg.select_sets(["a:train", "b"], [6]) == [("a", "train", 6), ("b", "val", 6)]
     with pytest.raises(SystemExit, match="one per --select set"):

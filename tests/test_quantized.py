@@ -203,23 +203,14 @@ def test_int8_conv3d_computes_the_float_convolution_up_to_quantization():
         Q.use_int8_conv3d(model, {"unet3d.down.9.0.0": [[0.0, 1.0], [0.0, 1.0]]})
 
 
-def _script(name: str):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_calibrate_script_writes_the_scales_into_the_checkpoint(tmp_path, capsys):
+def test_calibrate_script_writes_the_scales_into_the_checkpoint(tmp_path, capsys, load_script):
     stem = tmp_path / "pix2voxpp-F-32"
     for suffix in (".json", ".safetensors"):
         shutil.copy(ROOT / "p2v" / "weights" / f"pix2voxpp-F-32{suffix}", stem.with_suffix(suffix))
     meta = json.loads(stem.with_suffix(".json").read_text())
     del meta["int8_encoder"]
     stem.with_suffix(".json").write_text(json.dumps(meta))
-    script = _script("calibrate_int8")
+    script = load_script("calibrate_int8")
     assert script.main(["--checkpoint", str(stem), "--views", "2"]) == 0
     stored = json.loads(stem.with_suffix(".json").read_text())["int8_encoder"]
     assert len(stored["scales"]) == 18 and stored["relative_error"] < 0.05 and "6 views" in stored["calibration"]
