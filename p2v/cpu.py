@@ -21,6 +21,10 @@ through :func:`choices` and :func:`use_bf16`:
 * ``int8_encoder_inference``: the image encoder in int8 (Pix2Vox++'s, the calibrated route's ResNet stem; :mod:`p2v.models.quantized`,
   oneDNN's kernels, fbgemm's where there are none), and with it the fusions, the decoder and the calibrated
   route's 3-D convolutions where the checkpoint stores their ranges: where neither bf16 nor more fp32 FLOPs are to be had;
+* ``int8_over_bf16_resolutions``: where bf16 is the row's choice, Pix2Vox++ at these resolutions still
+  runs the int8 forms (float32 around them) when its checkpoint stores their ranges: on AMX the int8
+  encoder, decoder and fusion of Pix2Vox++/F 32³ are 1.1-1.4x its bf16 fast path, while at 128³ (the
+  decoder in float32) and for the calibrated route bf16 is faster;
 * ``keep_freed_memory_training``: glibc's malloc keeps freed memory for reuse during training
   (:func:`keep_freed_memory`) instead of giving every large tensor its own mapping and unmapping it
   when freed, so that a step does not fault in its activations' pages afresh (a 16 x 64 x 112 x 112
@@ -68,6 +72,7 @@ class CpuChoices:
     bf16_slowdown: float | None = None  # bf16 time / fp32 time where bf16 does not pay (measured)
     int8_encoder_inference: bool = False
     keep_freed_memory_training: bool = True
+    int8_over_bf16_resolutions: tuple[int, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -78,7 +83,13 @@ CHOICES: dict[str, CpuChoices] = {
     # AVX-512 + AMX-BF16 (the reference machine, 2 cores): bf16 autocast 2.5x fp32 in training
     # (15 -> 41 samples/s, Pix2Vox++/F stage 1), inference fast path 7.6 ms at 1 view with bf16;
     # channels-last 2-3x faster for the 3-D convolutions (backward included).
-    "amx": CpuChoices("amx", True, True, True, True, True, True, 1, False, "measured (AVX-512 + AMX-BF16, 2 cores)"),
+    # Pix2Vox++ 32^3 with its int8 forms (AMX-INT8 through oneDNN) against its bf16 fast path, interleaved
+    # (Intel Xeon, 2 cores): F32 6.2 / 14.2 / 23.7 / 39.2 ms against 8.5 / 15.7 / 27.8 / 48.1 at 1 / 2 / 4 / 8
+    # views, A32 44.3 / 140.0 against 49.9 / 153.3 at 1 / 8; slower at 128^3 (F128 140.6 against 77.4 at 1
+    # view) and for the calibrated route (LSM32 121.9 against 86.0 at 8 views): there bf16.
+    "amx": CpuChoices(
+        "amx", True, True, True, True, True, True, 1, False, "measured (AVX-512 + AMX-BF16, 2 cores)", int8_over_bf16_resolutions=(32,)
+    ),
     # AVX-512-BF16 without AMX: native bf16 dot products (no emulation); not measured here,
     # so the AMX row's choices.
     "avx512_bf16": CpuChoices("avx512_bf16", True, True, True, True, True, True, 1, False, "not measured: the AMX row's choices"),
@@ -214,6 +225,15 @@ def use_int8(device: str | torch.device, precision: str | bool | None = "auto") 
     if want == "auto":
         want = "int8" if choices(device).int8_encoder_inference else "fp32"
     return want == "int8" and int8_available()
+
+
+def int8_over_bf16(device: str | torch.device, resolution: int, precision: str | bool | None = "auto") -> bool:
+    """Whether Pix2Vox++ at ``resolution`` runs its int8 forms instead of bf16 on ``device``: the table's
+    ``int8_over_bf16_resolutions`` where bf16 is its choice and ``precision`` is ``"auto"``."""
+    if device is None or torch.device(device).type != "cpu" or requested_precision(precision) != "auto":
+        return False
+    row = choices(device)
+    return row.bf16_inference and resolution in row.int8_over_bf16_resolutions and int8_available()
 
 
 @lru_cache(maxsize=1)

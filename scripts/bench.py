@@ -190,6 +190,12 @@ def prepare_fast(model: nn.Module, use_bf16: bool, device: torch.device, **overr
     return fast
 
 
+def _volume(m: nn.Module, inputs: tuple[Tensor, ...], bf16: bool) -> Tensor:
+    with torch.inference_mode(), torch.autocast(inputs[0].device.type, dtype=torch.bfloat16, enabled=bf16):
+        out = m(*inputs)
+        return out if isinstance(out, Tensor) else out.volume
+
+
 def bench_row(
     name: str, views: list[int], repeats: int, use_bf16: bool, device: torch.device, do_compile: bool, compile_mode: str | None
 ) -> dict[str, Any]:
@@ -208,11 +214,24 @@ def bench_row(
         model = build_model(name[0], int(name[1:])).eval().to(device)
         entry["model"] = f"Pix2Vox++/{name[0]} {name[1:]}^3"
     entry["parameters"] = sum(p.numel() for p in model.parameters())
+    from p2v.cpu import int8_available, int8_over_bf16, use_int8
+
+    # what the commands run: Pix2Vox++ at a resolution where the table prefers int8 to bf16 takes its int8 forms
+    over = not lsm and use_bf16 and int8_over_bf16(device, int(name[1:]))
+    fast_bf16 = use_bf16 and not over
+    entry["fast_form"] = "bf16" if fast_bf16 else "int8" if over or (use_int8(device) and not use_bf16) else "fp32"
     t0 = time.perf_counter()
-    fast = prepare_fast(model, use_bf16, device)
+    fast = prepare_fast(model, fast_bf16, device, **({"int8": True, "int8_fusion": True} if over else {}))
     entry["prepare_seconds"] = time.perf_counter() - t0
     compiled = compile_for_inference(fast, compile_mode) if do_compile else None
-    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)
+    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=fast_bf16)
+    # where bf16 pays, the other form too, interleaved: the int8 forms (as P2V_PRECISION=int8 runs them,
+    # float32 around them) beside a bf16 fast path, bf16 beside an int8 one
+    other, other_form = None, None
+    if use_bf16 and device.type == "cpu" and int8_available():
+        other_form = "bf16" if over else "int8"
+        other = prepare_fast(model, True, device) if over else prepare_fast(model, False, device, int8=True, int8_fusion=True)
+    entry["other_form"] = other_form
     for v in views:
         inputs = lsm_inputs(v, device) if lsm else (torch.randn(1, v, 3, 224, 224, device=device),)
 
@@ -227,6 +246,8 @@ def bench_row(
 
         e: dict[str, Any] = {}
         fns: dict[str, Callable[[], Any]] = {"reference": ref, "fast": fst}
+        if other is not None:
+            fns[other_form] = lambda m=other, inputs=inputs: _volume(m, inputs, other_form == "bf16")
         if compiled is not None:
             t0 = time.perf_counter()
             fst(compiled)
@@ -241,6 +262,9 @@ def bench_row(
         e["fast_vs_fp32"] = agreement(a, fst())
         if compiled is not None:
             e["compiled_vs_fp32"] = agreement(a, fst(compiled))
+        if other is not None:
+            e[f"speedup_{other_form}_median"] = e["reference"]["median_ms"] / e[other_form]["median_ms"]
+            e[f"{other_form}_vs_fp32"] = agreement(a, _volume(other, inputs, other_form == "bf16"))
         e["load"] = load()
         entry[str(v)] = e
         line = f"{name} {v} views: ref {e['reference']['median_ms']:.1f} ms  fast {e['fast']['median_ms']:.1f} ms"
@@ -248,6 +272,8 @@ def bench_row(
         if compiled is not None:
             line += f"  compiled {e['compiled']['median_ms']:.1f} ms x{e['speedup_compiled_median']:.2f}"
             line += f" (compile {e['compile_seconds']:.1f} s)"
+        if other is not None:
+            line += f"  ({entry['fast_form']}; {other_form} {e[other_form]['median_ms']:.1f} ms x{e[f'speedup_{other_form}_median']:.2f})"
         print(line + f"  load {e['load'][0]}", flush=True)
     return entry
 
@@ -284,8 +310,11 @@ def ablation(views: list[int], repeats: int, use_bf16: bool, device: torch.devic
     Per view count, interleaved: the parts of the fast path (encoder, decoder, fusion on the
     decoder's outputs) and the whole fast path as the commands build it (``fast``) and with
     one choice changed: the fusion's channel padding, channels-last of the 2-D or of the
-    3-D convolutions, the int8 encoder, the int8 fusion, bf16 (1 view only: where it does not
-    pay it is slow).
+    3-D convolutions, the int8 encoder, the int8 fusion, bf16 (where it does not pay, 1 view
+    only: it is slow). Where bf16 is the row's choice, the int8 variants run as
+    ``P2V_PRECISION=int8`` does (float32 around the int8 parts) and fp32 at every view count;
+    where the table also prefers int8 for Pix2Vox++ 32³ (``int8_over_bf16_resolutions``: AMX),
+    ``fast`` is the bf16 path and ``int8_encoder_fusion_True`` what the commands run.
     """
     from p2v.cpu import choices
     from p2v.models import build_model
@@ -301,9 +330,16 @@ def ablation(views: list[int], repeats: int, use_bf16: bool, device: torch.devic
     variants[f"channels_last_2d_{not cl[0]}"] = prepare_fast(model, use_bf16, device, channels_last=(not cl[0], cl[1]))
     variants[f"channels_last_3d_{not cl[1]}"] = prepare_fast(model, use_bf16, device, channels_last=(cl[0], not cl[1]))
     int8 = bool(getattr(variants["fast"], PREPARED, {}).get("int8_encoder"))
-    variants[f"int8_encoder_{not int8}"] = prepare_fast(model, use_bf16, device, int8=not int8)
     int8_fusion = bool(getattr(variants["fast"], PREPARED, {}).get("int8_fusion"))
-    variants[f"int8_fusion_{not int8_fusion}"] = prepare_fast(model, use_bf16, device, int8_fusion=not int8_fusion)
+    fp32_variants: set[str] = set()
+    if use_bf16 and not int8:
+        # where bf16 is this row's choice, int8 as P2V_PRECISION=int8 runs it: float32 around the int8 parts, no autocast
+        variants["int8_encoder_True"] = prepare_fast(model, False, device, int8=True, int8_fusion=False)
+        variants["int8_encoder_fusion_True"] = prepare_fast(model, False, device, int8=True, int8_fusion=True)
+        fp32_variants = {"int8_encoder_True", "int8_encoder_fusion_True"}
+    else:
+        variants[f"int8_encoder_{not int8}"] = prepare_fast(model, use_bf16, device, int8=not int8)
+        variants[f"int8_fusion_{not int8_fusion}"] = prepare_fast(model, use_bf16, device, int8_fusion=not int8_fusion)
     bf16_variant = prepare_fast(model, not use_bf16, device)
     fast = variants["fast"]
     out: dict[str, Any] = {"choices": row.to_dict()}
@@ -324,11 +360,11 @@ def ablation(views: list[int], repeats: int, use_bf16: bool, device: torch.devic
 
             return go
 
-        fns: dict[str, Callable[[], Any]] = {k: (lambda m=m: run(m)) for k, m in variants.items()}
+        fns: dict[str, Callable[[], Any]] = {k: (lambda m=m, k=k: run(m, use_bf16 and k not in fp32_variants)) for k, m in variants.items()}
         fns["part_encoder"] = part(lambda x=x: fast.encoder(x[0]))
         fns["part_decoder"] = part(lambda feats=feats: fast.decoder(feats))
         fns["part_fusion"] = part(lambda c=context, k=coarse, v=v: fast.fusion(c, k, v))
-        if v == 1:
+        if v == 1 or use_bf16:  # bf16 where it does not pay is slow: 1 view only
             fns[f"bf16_{not use_bf16}"] = lambda: run(bf16_variant, not use_bf16)
         e = time_interleaved(fns, repeats)
         base = e["fast"]["median_ms"]

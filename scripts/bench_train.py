@@ -144,6 +144,8 @@ VARIANTS = {
     "bf16_encoder_fused_adam": Variant("bf16_encoder_fused_adam", bf16="encoder", fused_adam=True),
     "bf16_frozen_fused_adam": Variant("bf16_frozen_fused_adam", bf16="frozen", fused_adam=True),
     "bf16_cached": Variant("bf16_cached", bf16="all", cached=True),
+    "bf16_keep_split2": Variant("bf16_keep_split2", bf16="all", keep_freed_memory=True, batch_split=2),
+    "bf16_cached_keep_split2": Variant("bf16_cached_keep_split2", bf16="all", cached=True, keep_freed_memory=True, batch_split=2),
 }
 
 
@@ -499,8 +501,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3, help="timed single-view steps per variant")
     ap.add_argument("--cycles", type=int, default=1, help="timed multi-view cycles (of 1..max-views views, one step each) per variant")
     ap.add_argument("--max-views", type=int, default=5, help="multi-view stage: 1..max-views views per batch (p2v train's default 5)")
-    single = ["reference", "auto", "fp32", "fp32_keep", "fp32_keep_split2", "fp32_cl3d", "fp32_nchw", "bf16_all", "bf16_encoder"]
-    multi = ["reference", "auto", "fp32", "fp32_cached", "fp32_cached_keep", "fp32_cached_keep_split2", "bf16_all", "bf16_frozen", "bf16_cached"]
+    single = ["reference", "auto", "fp32", "fp32_keep", "fp32_keep_split2", "fp32_cl3d", "fp32_nchw", "bf16_all", "bf16_encoder", "bf16_keep_split2"]
+    multi = ["reference", "auto", "fp32", "fp32_cached", "fp32_cached_keep", "fp32_cached_keep_split2", "bf16_all", "bf16_frozen", "bf16_cached", "bf16_cached_keep_split2"]
     ap.add_argument("--variants", nargs="+", default=None, choices=sorted(VARIANTS), help=f"single-view stage variants (default {single})")
     ap.add_argument("--multi-view-variants", nargs="+", default=None, choices=sorted(VARIANTS), help=f"default {multi}")
     ap.add_argument("--stages", nargs="+", default=["single-view", "multi-view"], choices=["single-view", "multi-view"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import shutil
@@ -123,6 +124,33 @@ def test_int8_is_chosen_per_cpu_kind_and_by_precision(monkeypatch):
     assert not use_int8("cuda", "int8")
     monkeypatch.setenv("P2V_PRECISION", "int8")
     assert use_int8("cpu")
+
+
+def test_amx_runs_pix2vox_32_in_int8_and_the_rest_in_bf16(monkeypatch):
+    """Where bf16 is the row's choice (AMX), Pix2Vox++ 32³ with stored ranges takes its int8 forms (float32
+    around them: no bf16 autocast), a 64³ one and the calibrated route keep bf16; forcing a precision
+    overrides it; a row without the resolutions (AVX-512-BF16, unmeasured) keeps bf16."""
+    from p2v.checkpoint import load_checkpoint, resolve_model
+    from p2v.cpu import int8_over_bf16
+    from p2v.models.inference import inference_autocast, inference_model, prefers_int8
+
+    monkeypatch.delenv("P2V_PRECISION", raising=False)
+    monkeypatch.setenv("P2V_CPU_KIND", "amx")
+    bundled = load_checkpoint(resolve_model(None, "uncalibrated"))[0]
+    assert int8_over_bf16("cpu", 32) and not int8_over_bf16("cpu", 64) and not int8_over_bf16("cpu", 32, "bf16")
+    assert prefers_int8(bundled) and not prefers_int8(bundled, "cpu", "bf16") and not prefers_int8(bundled, "cuda")
+    fast = inference_model(bundled, "cpu")
+    assert fast.p2v_inference["int8_encoder"] and fast.p2v_inference["int8_fusion"] and not fast.p2v_inference["bf16"]
+    assert isinstance(inference_autocast(fast), contextlib.nullcontext)
+    half = inference_model(bundled, "cpu", bf16="bf16")
+    assert half.p2v_inference["bf16"] and not half.p2v_inference.get("int8_encoder")
+    big = build_model("F", 64)
+    big.encoder.int8_scales = bundled.encoder.int8_scales
+    assert not prefers_int8(big) and inference_model(big, "cpu").p2v_inference["bf16"]
+    calibrated = load_checkpoint(resolve_model(None, "calibrated"))[0]
+    assert not prefers_int8(calibrated) and inference_model(calibrated, "cpu").p2v_inference["bf16"]
+    monkeypatch.setenv("P2V_CPU_KIND", "avx512_bf16")
+    assert not prefers_int8(bundled) and inference_model(bundled, "cpu").p2v_inference["bf16"]
 
 
 def test_lsm_resnet_stem_has_an_int8_form_and_the_unet_none(monkeypatch):

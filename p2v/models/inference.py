@@ -585,13 +585,16 @@ def inference_model(
     was_training = model.training
     fast = copy.deepcopy(model.eval()).to(device)
     row = choices(device)
+    half, int8 = use_bf16(device, bf16), use_int8(device, bf16)
+    if half and not int8 and prefers_int8(model, device, bf16):
+        half, int8 = False, True  # Pix2Vox++ 32³ on AMX: its int8 forms beat its bf16 path (p2v.cpu.int8_over_bf16)
     prepare_for_inference(
         fast,
-        bf16=use_bf16(device, bf16),
+        bf16=half,
         channels_last=(row.channels_last_2d_inference, row.channels_last_3d_inference),
         fusion_channel_block=row.fusion_channel_block,
     )
-    if use_int8(device, bf16):
+    if int8:
         if requested_precision(bf16) == "int8" or has_int8_scales(model):
             use_int8_encoder(fast, model)  # "auto": only a checkpoint with stored ranges (a calibration pass would cost more than it saves)
         # the other int8 forms where the checkpoint stores their ranges (scripts/calibrate_int8.py)
@@ -604,6 +607,15 @@ def inference_model(
                 use(fast, ranges)
     model.train(was_training)
     return fast
+
+
+def prefers_int8(model: nn.Module, device: str | torch.device = "cpu", precision: str | bool | None = "auto") -> bool:
+    """Whether ``model``, a Pix2Vox++ whose checkpoint stores its int8 ranges, runs its int8 forms instead
+    of bf16 on ``device`` (:func:`p2v.cpu.int8_over_bf16`: the row's resolutions, ``"auto"`` precision)."""
+    from p2v.cpu import int8_over_bf16
+    from p2v.models.pix2vox import Pix2VoxPP
+
+    return isinstance(model, Pix2VoxPP) and has_int8_scales(model) and int8_over_bf16(device, model.config.resolution, precision)
 
 
 def has_int8_form(model: nn.Module) -> bool:
@@ -632,8 +644,8 @@ def use_int8_encoder(fast: nn.Module, model: nn.Module) -> bool:
     fast.encoder = int8_encoder(model.encoder.eval())
     model.encoder.train(was_training)
     getattr(fast, PREPARED)["int8_encoder"] = True
-    for m in fast.modules():  # the decoder's big matrix product too (GemmConvTranspose3d.to_int8)
-        if isinstance(m, GemmConvTranspose3d):
+    for m in fast.modules():  # the decoder's big matrix product too (GemmConvTranspose3d.to_int8), where it runs in float32
+        if isinstance(m, GemmConvTranspose3d) and m.weight_matrix.dtype == torch.float32:
             m.to_int8()
             getattr(fast, PREPARED)["int8_decoder_gemm"] = True
     return True
