@@ -23,7 +23,7 @@ through :func:`choices` and :func:`use_bf16`:
   route's 3-D convolutions where the checkpoint stores their ranges: where neither bf16 nor more fp32 FLOPs are to be had;
 * ``int8_over_bf16_resolutions``: where bf16 is the row's choice, Pix2Vox++ at these resolutions still
   runs the int8 forms (float32 around them) when its checkpoint stores their ranges: on AMX the int8
-  encoder, decoder and fusion of Pix2Vox++/F 32³ are 1.1-1.4x its bf16 fast path, while at 128³ (the
+  encoder, decoder and fusion of Pix2Vox++/F 32³ are 1.03-1.4x its bf16 fast path, while at 128³ (the
   decoder in float32) and for the calibrated route bf16 is faster;
 * ``keep_freed_memory_training``: glibc's malloc keeps freed memory for reuse during training
   (:func:`keep_freed_memory`) instead of giving every large tensor its own mapping and unmapping it
