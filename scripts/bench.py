@@ -364,7 +364,7 @@ def ablation(views: list[int], repeats: int, use_bf16: bool, device: torch.devic
         fns["part_encoder"] = part(lambda x=x: fast.encoder(x[0]))
         fns["part_decoder"] = part(lambda feats=feats: fast.decoder(feats))
         fns["part_fusion"] = part(lambda c=context, k=coarse, v=v: fast.fusion(c, k, v))
-        if v == 1 or use_bf16:  # bf16 where it does not pay is slow: 1 view only
+        if v == 1 or use_bf16:  # fp32 beside bf16 at every view count; bf16 where it does not pay (slow) at 1 view only
             fns[f"bf16_{not use_bf16}"] = lambda: run(bf16_variant, not use_bf16)
         e = time_interleaved(fns, repeats)
         base = e["fast"]["median_ms"]
