@@ -224,7 +224,6 @@ def bench_row(
     fast = prepare_fast(model, fast_bf16, device, **({"int8": True, "int8_fusion": True} if over else {}))
     entry["prepare_seconds"] = time.perf_counter() - t0
     compiled = compile_for_inference(fast, compile_mode) if do_compile else None
-    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=fast_bf16)
     # where bf16 pays, the other form too, interleaved: the int8 forms (as P2V_PRECISION=int8 runs them,
     # float32 around them) beside a bf16 fast path, bf16 beside an int8 one
     other, other_form = None, None
@@ -240,9 +239,7 @@ def bench_row(
                 return naive_lsm_forward(model, *inputs) if lsm else naive_forward(model, *inputs)
 
         def fst(m: nn.Module = fast, inputs: tuple[Tensor, ...] = inputs) -> Tensor:
-            with torch.inference_mode(), autocast():
-                out = m(*inputs)
-                return out if isinstance(out, Tensor) else out.volume
+            return _volume(m, inputs, fast_bf16)
 
         e: dict[str, Any] = {}
         fns: dict[str, Callable[[], Any]] = {"reference": ref, "fast": fst}
