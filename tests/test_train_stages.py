@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 import torch
 
 
@@ -113,3 +114,30 @@ def test_stage2_cache_gives_the_uncached_loss(tiny_root, tmp_path, train_config)
     assert (tmp_path / "s2-True" / "stage2_cache" / "contexts.npy").is_file()
     assert not (tmp_path / "s2-False" / "stage2_cache").exists()
     assert abs(losses[True] - losses[False]) < 1e-5, losses
+
+
+def test_view_weights_draw_the_view_counts_they_weigh():
+    from p2v.errors import P2VError
+    from p2v.train import draw_views, views_generator
+
+    gen = views_generator(0, 0)
+    counts = torch.bincount(torch.tensor([draw_views(4, [3.0, 1.0, 0.0, 0.0], gen) for _ in range(2000)]), minlength=5)
+    assert counts[0] == 0 and counts[3] == 0 and counts[4] == 0  # never 0 views, never a zero-weight count
+    assert 0.70 < counts[1] / 2000 < 0.80  # 3:1
+    uniform = [draw_views(3, None, views_generator(0, 1)) for _ in range(1)]
+    assert uniform == [int(torch.randint(1, 4, (1,), generator=views_generator(0, 1)))]  # no weights: the uniform draw as before
+    assert draw_views(1, [0.0, 1.0], gen) == 1  # a single-view stage
+    with pytest.raises(P2VError, match="view weights"):
+        draw_views(4, [1.0, 1.0], gen)
+
+
+def test_cli_refuses_view_weights_that_do_not_fit_max_views(tmp_path):
+    from p2v.cli import build_parser
+    from p2v.commands.train import config_from_args
+    from p2v.errors import P2VError
+
+    args = build_parser().parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--route", "calibrated", "--max-views", "3", "--view-weights", "1", "2"])
+    with pytest.raises(P2VError, match="--view-weights"):
+        config_from_args(args)
+    args = build_parser().parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--route", "calibrated", "--max-views", "3", "--view-weights", "2", "1", "1"])
+    assert config_from_args(args).view_weights == [2.0, 1.0, 1.0]

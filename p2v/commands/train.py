@@ -44,6 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stage1-epochs", type=int, default=20, help="single-view epochs (calibrated: added to stage 2)")
     p.add_argument("--stage2-epochs", type=int, default=10, help="multi-view epochs")
     p.add_argument("--max-views", type=int, default=5, help="stage 2 draws 1..max-views views per batch")
+    p.add_argument(
+        "--view-weights", type=float, nargs="+", metavar="W",
+        help="relative weights of drawing 1, 2, ..., max-views views per batch (default: uniform), e.g. 2 2 2 2 1 1 1 1 with --max-views 8",
+    )
     p.add_argument("--freeze", action=argparse.BooleanOptionalAction, default=True, help="freeze encoder/decoder in stage 2 (the author's prescription)")
     p.add_argument("--batch-size", type=int, default=32, help="global batch: under torchrun split evenly across the processes (a multiple of their number)")
     p.add_argument("--lr", type=float, default=1e-3)
@@ -124,6 +128,8 @@ def config_from_args(args: argparse.Namespace):
         ).to_dict()
     if args.max_views < 1 or args.batch_size < 1 or args.batch_split < 1:
         raise P2VError("--max-views, --batch-size and --batch-split must be at least 1")
+    if args.view_weights is not None and (len(args.view_weights) != args.max_views or min(args.view_weights) < 0 or sum(args.view_weights) <= 0):
+        raise P2VError(f"--view-weights: give {args.max_views} non-negative weights, one per view count 1..{args.max_views} (--max-views), not all zero")
     if not 0.0 <= args.ema < 1.0:
         raise P2VError(f"--ema is the weight average's decay per step, in [0, 1) (e.g. 0.99; 0: off), got {args.ema}")
     return TrainConfig(
@@ -142,6 +148,7 @@ def config_from_args(args: argparse.Namespace):
         seed=args.seed,
         bf16=precision(args) != "fp32",
         random_yaw=args.random_yaw,
+        view_weights=list(args.view_weights) if args.view_weights else None,
         val_views=args.val_views,
         max_objects_per_category=args.max_objects_per_category,
         steps_per_epoch=args.steps_per_epoch,

@@ -48,6 +48,7 @@ from p2v.train.data import (
     _epoch_seed,  # noqa: F401 (tests, benchmarks)
     _sample_seed,  # noqa: F401 (tests, benchmarks)
     _worker_init,  # noqa: F401 (tests, benchmarks)
+    draw_views,
     make_dataset,
     make_loader,
     seed_everything,
@@ -87,6 +88,7 @@ __all__ = [
     "broadcast_object",
     "default_stages",
     "describe_machine",
+    "draw_views",
     "init_distributed",
     "init_from_checkpoint",
     "make_dataset",

@@ -42,6 +42,7 @@ class TrainConfig:
     batch_split: int = 1  # > 1: each step's batch in this many slices, forward and backward side by side on threads (p2v.train.split; BatchNorm per slice)
     keep_freed_memory: bool | None = None  # CPU: malloc keeps freed memory for the next step (p2v.cpu.keep_freed_memory); None: the CPU kind's choice
     random_yaw: bool = False  # calibrated route: rotate each scene about +Y (cameras + voxels)
+    view_weights: list[float] | None = None  # multi-view stages: relative weights of drawing 1, 2, … max_views views per step (None: uniform)
     val_views: int = 0  # views for validation (0: the stage's max_views)
     val_every: int = 1
     max_objects_per_category: int | None = None

@@ -30,6 +30,20 @@ def views_generator(seed: int, global_epoch: int) -> torch.Generator:
     return torch.Generator().manual_seed(_epoch_seed(seed, global_epoch) + 1)
 
 
+def draw_views(max_views: int, weights: list[float] | None, generator: torch.Generator) -> int:
+    """One step's view count: 1 for a single-view stage, else 1…``max_views``, uniformly or with
+    the relative ``weights`` of 1, 2, … views (:attr:`TrainConfig.view_weights`, as many as the
+    stage's ``max_views`` or more, the rest ignored)."""
+    if max_views == 1:
+        return 1
+    if not weights:
+        return int(torch.randint(1, max_views + 1, (1,), generator=generator))
+    w = torch.tensor(weights[:max_views], dtype=torch.float64)
+    if len(w) < max_views or bool((w < 0).any()) or float(w.sum()) <= 0:
+        raise P2VError(f"view weights {list(weights)}: give {max_views} non-negative weights (1…{max_views} views), not all zero")
+    return int(torch.multinomial(w, 1, generator=generator)) + 1
+
+
 def _sample_seed(epoch_seed: int, index: int, stream: int = 0) -> int:
     """The seed of one sample's random draws in one epoch (``stream`` tells apart independent uses)."""
     return int(np.random.SeedSequence([epoch_seed, index, stream]).generate_state(1, np.uint64)[0] % 2**63)

@@ -16,7 +16,7 @@ from p2v.cpu import keep_freed_memory
 from p2v.errors import P2VError
 from p2v.models.inference import bf16_supported, to_channels_last
 from p2v.train.config import Stage, TrainConfig
-from p2v.train.data import SampleSeeded, _epoch_seed, make_dataset, make_loader, seed_everything, to_device, views_generator, yaw_augment
+from p2v.train.data import SampleSeeded, _epoch_seed, make_dataset, make_loader, seed_everything, to_device, draw_views, views_generator, yaw_augment
 from p2v.train.distributed import (
     Ranks,
     all_reduce_sum,
@@ -474,7 +474,7 @@ def _run_epoch(
     for step, batch in enumerate(loader):
         if step >= n_steps:
             break
-        views = 1 if stage.max_views == 1 else int(torch.randint(1, stage.max_views + 1, (1,), generator=views_gen))
+        views = draw_views(stage.max_views, cfg.view_weights, views_gen)
         batch = as_model_dtype(to_device(batch, run.device), run.model)
         if cfg.random_yaw and run.route.needs_cameras:
             batch = yaw_augment(batch, shared_seed)
