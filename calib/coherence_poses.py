@@ -34,7 +34,11 @@ relative to view 0 matter). The estimator:
    bilinear coherence.
 3. **Ranking** by coherence; hypotheses within ``ambiguity_eps`` of the best with a view more
    than ``ambiguity_min_deg`` away (a half turn for a box, any azimuth for a bottle) are
-   flagged as equally good.
+   flagged as equally good. With the images (``images=``), the colours tell what the
+   silhouettes cannot: the best hypotheses are searched again, each view moved over the whole
+   turn among the positions that keep the silhouettes coherent, by their *photo-consistency*
+   (:mod:`calib.photo_consistency`: whether the views agree on the colours of the hull's
+   surface they share), and all are ranked by coherence minus ``photo_weight`` times it.
 4. **Frame**: the visual hull of each hypothesis is turned about +Y so that its smallest
    horizontal bounding rectangle is axis-aligned (``align_yaw``: where made objects have their
    box, and how the training objects stand in the grid), centred at the origin and scaled so
@@ -119,6 +123,18 @@ class CoherencePoseOptions:
             rectangle lies on the x and z axes (and measure the diagonal there): the calibrated
             network was trained on objects in their canonical yaw (up to quarter turns), which is
             where most made objects have their box; +0.01–0.03 IoU@0.3 on these poses.
+        photo_weight: with the images (``estimate_coherence_poses(images=…)``), the weight of their
+            photo-consistency (:mod:`calib.photo_consistency`: do the views agree on the colour
+            of the hull's surface they share; 0 agree, about 1 random) against the score: the
+            best ``photo_hypotheses`` are searched again, each view in turn moved over the whole
+            turn at ``photo_azimuth_step_deg`` (the others fixed), where among the moves within
+            ``photo_coherence_eps`` of the scan's best coherence (at most ``photo_candidates``,
+            ``photo_passes`` rounds) ``score − photo_weight · photo`` is highest, refined again,
+            and ranked by that (one colour, no texture: the photo term is 0 and nothing moves).
+            This is what tells the turns that silhouettes cannot (a bottle's, a box's half
+            turn). 0: silhouettes and feature pairs only.
+        photo_resolution: voxels per side of the photo-consistency grid (a cube around the
+            object's depth range).
         seed: random insertion orders.
         min_views: fewer views than this is an error (at least 2).
         workers: threads that run the independent searches (the coarse hypotheses, then the
@@ -156,6 +172,13 @@ class CoherencePoseOptions:
     seed: int = 0
     min_views: int = 2
     workers: int = 0
+    photo_weight: float = 0.2
+    photo_azimuth_step_deg: float = 15.0
+    photo_coherence_eps: float = 0.05
+    photo_candidates: int = 4
+    photo_passes: int = 2
+    photo_hypotheses: int = 2
+    photo_resolution: int = 24
 
     def elevations(self) -> tuple[float, ...]:
         """The elevations (degrees) of the coarse scans."""
@@ -184,6 +207,9 @@ class CoherenceHypothesis:
         coherence: ``(V,)`` per-view coherence in [0, 1].
         origin: how the hypothesis was found (``turntable+``, ``insertion 2``, ``mirror of …``).
         features: the feature term of the score (0 without feature pairs).
+        photo: the photo-consistency of the images under these cameras (lower is better;
+            ``nan`` without images, or where it cannot tell). Hypotheses are ranked by
+            ``score − photo_weight · photo`` (the photo term 0 where ``nan``).
     """
 
     cameras: Cameras
@@ -191,10 +217,11 @@ class CoherenceHypothesis:
     coherence: Tensor
     origin: str
     features: float = 0.0
+    photo: float = float("nan")
 
     @property
     def score(self) -> float:
-        """Mean coherence over the views plus the feature term: what hypotheses are ranked by."""
+        """Mean coherence over the views plus the feature term."""
         return float(self.coherence.mean()) + self.features
 
 
@@ -699,9 +726,10 @@ def _take_best(state: _State, k: int, cand: Tensor, score: float, eps: float) ->
     return score, False
 
 
-def _local_search(state: _State, options: CoherencePoseOptions, free: Tensor) -> float:
-    """Coordinate pattern search around the current cameras: each view in turn tries ± a step in
-    every free parameter (the others fixed), steps halving from ``local_steps_deg[0]``.
+def _local_search(state: _State, options: CoherencePoseOptions, free: Tensor, only: set[int] | None = None) -> float:
+    """Coordinate pattern search around the current cameras: each view in turn (or each of
+    ``only``) tries ± a step in every free parameter (the others fixed), steps halving from
+    ``local_steps_deg[0]``.
 
     Cheap where Adam on the bilinear measure is not (no autograd: one batched scan per view),
     and it optimises the ranking's own measure. Returns the final score.
@@ -717,7 +745,7 @@ def _local_search(state: _State, options: CoherencePoseOptions, free: Tensor) ->
             changed = False
             for k in range(v):
                 dims = [d for d in range(6) if free[k, d] > 0]
-                if not dims:
+                if not dims or (only is not None and k not in only):
                     continue
                 cand = state.params[k].expand(2 * len(dims), 6).clone()
                 for n, d in enumerate(dims):
@@ -731,6 +759,49 @@ def _local_search(state: _State, options: CoherencePoseOptions, free: Tensor) ->
             if not changed:
                 break
     return score
+
+
+def _photo_term(photo: Tensor, weight: float) -> Tensor:
+    """``weight · photo`` with ``nan`` (the test does not apply) as 0."""
+    return weight * torch.nan_to_num(photo, nan=0.0)
+
+
+def _photo_search(state: _State, scorer: Any, options: CoherencePoseOptions) -> set[int]:
+    """Each view in turn over the whole turn (the others fixed): among the azimuths whose score
+    is within ``photo_coherence_eps`` of the scan's best, move to the one with the highest
+    ``score − photo_weight · photo`` where it beats the current cameras'. Returns the views moved
+    (view 0 moved: all, since turning it is turning the others)."""
+    v = state.params.shape[0]
+    steps = torch.deg2rad(torch.arange(0.0, 360.0, options.photo_azimuth_step_deg))
+    lam = options.photo_weight
+    current = state.score(range(v)) - float(_photo_term(scorer.score(state.R[None], state.t[None]), lam)[0])
+    moved: set[int] = set()
+    for _ in range(options.photo_passes):
+        changed = False
+        for k in range(v):  # view 0 too: turning it is turning the others together; the gauge is fixed again after
+            cand = state.params[k].expand(len(steps), 6).clone()
+            cand[:, 0] = cand[:, 0] + steps  # steps[0] = 0: the current azimuth
+            sc = state.scan(k, cand, range(v))
+            near = (sc >= sc.max() - options.photo_coherence_eps).nonzero()[:, 0]
+            near = near[sc[near].argsort(descending=True)][: max(1, options.photo_candidates)]
+            near = near[near != 0]
+            if not len(near):
+                continue
+            R, t = pose_from_params(cand[near])
+            Rall = state.R.expand(len(near), -1, -1, -1).clone()
+            tall = state.t.expand(len(near), -1, -1).clone()
+            Rall[:, k], tall[:, k] = R, t
+            total = sc[near] - _photo_term(scorer.score(Rall, tall), lam)
+            best = int(total.argmax())
+            if float(total[best]) > current + 1e-4:
+                state.set(k, cand[near[best]])
+                current = float(total[best])
+                moved |= set(range(v)) if k == 0 else {k}
+                changed = True
+        if not changed:
+            break
+    _regauge(state.params)
+    return moved
 
 
 # --------------------------------------------------------------------------- bilinear coherence (refinement)
@@ -923,6 +994,7 @@ def estimate_coherence_poses(
     options: CoherencePoseOptions | None = None,
     names: Sequence[str] | None = None,
     pairs: Sequence[ViewPair] | None = None,
+    images: Tensor | Sequence[np.ndarray] | None = None,
 ) -> CoherencePoseResult:
     """Pose every view from the silhouettes alone by maximising their coherence.
 
@@ -935,6 +1007,9 @@ def estimate_coherence_poses(
         names: view names for the report.
         pairs: relative rotations from feature matches (:func:`match_views`), an extra term of
             the score where texture allows; None or empty: silhouettes only.
+        images: ``(V, H, W, 3)`` colours of the masks' views (uint8 RGB, or floats in [0, 1]):
+            their photo-consistency searches and ranks the hypotheses again
+            (``options.photo_weight``); None: silhouettes (and pairs) only.
 
     Returns:
         :class:`CoherencePoseResult`: cameras ``(V,)`` with the given K, per-view coherence, the
@@ -946,7 +1021,11 @@ def estimate_coherence_poses(
     with torch.inference_mode(False), torch.no_grad():
         masks = torch.as_tensor(masks).detach().cpu().clone()
         K = None if K is None else torch.as_tensor(K).detach().cpu().clone()
-        return _estimate(masks, K, options or CoherencePoseOptions(), names, list(pairs or []))
+        if images is not None:
+            images = torch.as_tensor(np.stack([np.asarray(im) for im in images]) if isinstance(images, (list, tuple)) else images).detach().cpu()
+            if images.ndim != 4 or images.shape[-1] != 3 or tuple(images.shape[:3]) != tuple(masks.shape[:3]):
+                raise CoherencePoseError(f"images must be (V, H, W, 3) beside masks {tuple(masks.shape)}, got {tuple(images.shape)}")
+        return _estimate(masks, K, options or CoherencePoseOptions(), names, list(pairs or []), images)
 
 
 def _run_all(fn: Callable[[Any], Any], jobs: list[Any], workers: int) -> list[Any]:
@@ -999,7 +1078,7 @@ def _pair_order(v: int, pairs: Sequence[ViewPair]) -> list[int]:
     return order + [i for i in range(1, v) if i not in seen]
 
 
-def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, names, pairs: list[ViewPair]) -> CoherencePoseResult:
+def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, names, pairs: list[ViewPair], images: Tensor | None = None) -> CoherencePoseResult:
     t0 = time.perf_counter()
     masks, K = _check_inputs(masks, K, options)
     v, h, w = masks.shape
@@ -1077,6 +1156,53 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
                 best_b = (p, coh, origin, feat)
         ranked.append(best_b)
     ranked.sort(key=lambda x: -(float(x[1].mean()) + x[3]))
+    photos = [float("nan")] * len(ranked)
+    photo_moves = 0
+
+    # 3b. with the images: the best hypotheses searched again with their photo-consistency, all ranked by it
+    if images is not None and options.photo_weight > 0 and v >= 2:
+        from calib.photo_consistency import PhotoConsistencyOptions, PhotoScorer
+
+        def photo_scorer(p: Tensor) -> PhotoScorer:
+            """A scorer on a cube around the visual hull of the cameras ``p`` (its box, 25 % margin)."""
+            R, t = pose_from_params(p)
+            pts = _hull_points(views, R, t, radius, options.depth_samples, t[:, 2])
+            if len(pts) >= 8:
+                lo, hi = torch.quantile(pts, 0.005, dim=0), torch.quantile(pts, 0.995, dim=0)
+                center, extent = 0.5 * (lo + hi), 1.25 * float((hi - lo).max())
+            else:
+                center, extent = torch.zeros(3), 2.0 * radius
+            popt = PhotoConsistencyOptions(resolution=options.photo_resolution, extent=extent, center=tuple(center.tolist()))
+            footprint = float(K[:, 0, 0].mean()) * (extent / options.photo_resolution) / float(t[:, 2].mean())
+            return PhotoScorer(images, masks, K, footprint_px=footprint, options=popt)
+
+        scorer = photo_scorer(ranked[0][0])  # one grid for all: around the best hypothesis's hull
+
+        def again(job: tuple[Tensor, Tensor, str, float]) -> tuple[Tensor, Tensor, str, float, int]:
+            st = new_state(job[0])
+            moved = _photo_search(st, scorer, options)
+            p = st.params.clone()
+            if moved and options.refine == "local":  # the moved views refined again (on the search's 15° grid until now)
+                st = _State(refine_views, p, radius, options.local_depth_samples, pairs, options)
+                _local_search(st, options, free, only=moved)
+                _regauge(st.params)
+                p = st.params.clone()
+            st = _State(refine_views, p, radius, options.refine_depth_samples, pairs, options)
+            R, t = pose_from_params(p)
+            photo = float(scorer.score(R[None], t[None])[0])
+            return p, st.coherence(range(v)), job[2] if not moved else f"{job[2]}, photo-searched", float(st._features(st.R, range(v))), len(moved), photo
+
+        def measured(job: tuple[Tensor, Tensor, str, float]) -> tuple[Tensor, Tensor, str, float, int, float]:
+            R, t = pose_from_params(job[0])
+            return (*job, 0, float(scorer.score(R[None], t[None])[0]))
+
+        top = max(1, options.photo_hypotheses)
+        searched = _run_all(lambda j: again(j[1]) if j[0] < top else measured(j[1]), list(enumerate(ranked)), options.workers)
+        photo_moves = sum(x[4] for x in searched)
+        ranked, photos = [x[:4] for x in searched], [x[5] for x in searched]
+        key = [float(x[1].mean()) + x[3] - float(_photo_term(torch.tensor(ph), options.photo_weight)) for x, ph in zip(ranked, photos)]
+        order = sorted(range(len(ranked)), key=lambda i: -key[i])
+        ranked, photos = [ranked[i] for i in order], [photos[i] for i in order]
 
     # 4. every hypothesis in its normalised frame
     out: list[CoherenceHypothesis] = []
@@ -1087,12 +1213,13 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
         R_n, t_n, s, c, yaw = _normalise(R, t, refine_views, radius, options.refine_depth_samples, options.hull_diagonal, options.align_yaw)
         if k == 0:
             scale, center, turn = s, c, yaw
-        out.append(CoherenceHypothesis(Cameras(K.clone(), R_n, t_n, size.clone()), p, coh, origin, feat))
+        out.append(CoherenceHypothesis(Cameras(K.clone(), R_n, t_n, size.clone()), p, coh, origin, feat, photos[k]))
     best = out[0]
     report = _report(best, out, names, options)
     report.update(
         coarse_scores=[s for s, _, _ in found],
         feature_pairs=[{"views": [p.i, p.j], "inliers": p.inliers} for p in pairs],
+        photo={"weight": options.photo_weight if images is not None else 0.0, "moves": photo_moves, "scores": [None if math.isnan(x) else x for x in photos]},
         frame={"scale": scale, "hull_center_in_search_frame": center.tolist(), "hull_diagonal": options.hull_diagonal, "yaw_deg": math.degrees(turn)},
         seconds=time.perf_counter() - t0,
     )

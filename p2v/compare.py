@@ -375,7 +375,7 @@ def input_rgb(sample: dict[str, Any], n: int) -> list[np.ndarray]:
 
 
 class CoherencePoses:
-    """Silhouette coherence with SIFT pairs, no category prior; a reference-free frame (module docstring)."""
+    """Silhouette coherence with SIFT pairs and photo-consistency, no category prior; a reference-free frame (module docstring)."""
 
     key, estimates = "coherence", True
 
@@ -392,7 +392,9 @@ class CoherencePoses:
         t0 = time.perf_counter()
         try:
             pairs = self.pairs(obj, n)
-            res = estimate_coherence_poses(obj.masks[:n, 0], obj.gt_cameras.K[:n], obj.setting.coherence_options or r2n2_coherence_options(), pairs=pairs)
+            res = estimate_coherence_poses(
+                obj.masks[:n, 0], obj.gt_cameras.K[:n], obj.setting.coherence_options or r2n2_coherence_options(), pairs=pairs, images=input_rgb(obj.sample, n)
+            )
         except CoherencePoseError as e:
             return Poses(None, reason=f"silhouette coherence failed ({e})", seconds=time.perf_counter() - t0, branch="none")
         gt = obj.gt_cameras[:n]

@@ -268,7 +268,8 @@ def coherence_options(options: Any = None):
 
 
 def coherence_poses(masks: torch.Tensor, images: Sequence[np.ndarray] | None = None, K: torch.Tensor | None = None, options: Any = None, names: Sequence[str] | None = None, features: bool = True):
-    """Cameras of the network input views ``masks (V, S, S)`` from silhouette coherence (and SIFT pairs of ``images``).
+    """Cameras of the network input views ``masks (V, S, S)`` from silhouette coherence, the SIFT pairs of
+    ``images`` and their photo-consistency (``CoherencePoseOptions.photo_weight``).
 
     ``K`` defaults to :func:`input_intrinsics` of the masks' size. Returns ``(result, pairs)``:
     a :class:`calib.coherence_poses.CoherencePoseResult` (reference-free frame) and the feature
@@ -279,7 +280,7 @@ def coherence_poses(masks: torch.Tensor, images: Sequence[np.ndarray] | None = N
     if K is None:
         K = input_intrinsics(masks.shape[-1])
     pairs = match_views(images, masks, K) if features and images is not None else []
-    return estimate_coherence_poses(masks, K, coherence_options(options), names, pairs), pairs
+    return estimate_coherence_poses(masks, K, coherence_options(options), names, pairs, images=images), pairs
 
 
 def colmap_explains_silhouettes(masks: torch.Tensor, cams: Cameras, index: Sequence[int], pairs: Sequence[Any] = (), options: Any = None) -> tuple[bool, dict]:

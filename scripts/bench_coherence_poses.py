@@ -6,7 +6,8 @@ held-out categories of ``p2v render --categories heldout``, the out-of-distribut
 ``--views``: the first n views' masks (the test crop of the 137² alpha, resized to the 224²
 network input, exactly as the network sees them) and, with ``--features``, SIFT matches of the
 same crops (:func:`calib.coherence_poses.match_views`) are posed by
-:func:`calib.coherence_poses.estimate_coherence_poses` with the input views' intrinsics.
+:func:`calib.coherence_poses.estimate_coherence_poses` with the input views' intrinsics and,
+unless ``--no-photo``, the crops' colours (their photo-consistency, :mod:`calib.photo_consistency`).
 
 **Gauge.** Only poses relative to the first view are measured: the estimate and the data set's
 cameras are related by the similarity fixed by the first view's ground-truth camera alone
@@ -123,6 +124,7 @@ def main() -> int:
     ap.add_argument("--prior", default="r2n2", choices=["r2n2", "none"], help="r2n2: the R2N2 elevation band and no roll (calib.coherence_poses.r2n2_coherence_options); none: the broad defaults of user photos")
     ap.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE", help="override a CoherencePoseOptions field (JSON value)")
     ap.add_argument("--features", action="store_true", help="add SIFT two-view rotations (match_views) as the extra term")
+    ap.add_argument("--no-photo", action="store_true", help="silhouettes (and --features) only: no photo-consistency of the images (CoherencePoseOptions.photo_weight)")
     ap.add_argument("--shape", action="store_true", help="also measure the shape prior's poses on the same views (bundled Pix2Vox++/F)")
     ap.add_argument("--iou", action="store_true", help="IoU@0.3: uncalibrated, calibrated with true cameras, calibrated with the coherence poses (bundled weights)")
     ap.add_argument(
@@ -148,6 +150,7 @@ def main() -> int:
         "views": list(views),
         "prior": args.prior,
         "features": args.features,
+        "photo": not args.no_photo,
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(options).items()},
         "threads": torch.get_num_threads(),
         "machine": machine(),
@@ -242,7 +245,7 @@ def run_set(name: str, root: str, views: tuple[int, ...], options: CoherencePose
                     pairs = match_views(rgb[:n], masks[:n], gt.K[:n]) if args.features else []
                     t1, c1 = time.perf_counter(), time.process_time()
                     try:
-                        est = estimate_coherence_poses(masks[:n], gt.K[:n], options, pairs=pairs)
+                        est = estimate_coherence_poses(masks[:n], gt.K[:n], options, pairs=pairs, images=None if args.no_photo else rgb[:n])
                     except CoherencePoseError as e:
                         failed[n].append(f"{tax}/{mid}: {e}")
                         continue
