@@ -133,8 +133,11 @@ class CoherencePoseOptions:
             and ranked by that (one colour, no texture: the photo term is 0 and nothing moves).
             This is what tells the turns that silhouettes cannot (a bottle's, a box's half
             turn). 0: silhouettes and feature pairs only.
-        photo_resolution: voxels per side of the photo-consistency grid (a cube around the
-            object's depth range).
+        photo_search_max_views: the search again runs up to this many views (what it was measured
+            to at most); with more, the hypotheses are only ranked with the photo term (the
+            search costs about 40 % more time at 8 views, and grows with the views).
+        photo_resolution: voxels per side of the photo-consistency grid (a cube around the best
+            hypothesis's visual hull).
         seed: random insertion orders.
         min_views: fewer views than this is an error (at least 2).
         workers: threads that run the independent searches (the coarse hypotheses, then the
@@ -178,6 +181,7 @@ class CoherencePoseOptions:
     photo_candidates: int = 4
     photo_passes: int = 2
     photo_hypotheses: int = 2
+    photo_search_max_views: int = 8
     photo_resolution: int = 24
 
     def elevations(self) -> tuple[float, ...]:
@@ -1196,7 +1200,7 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
             R, t = pose_from_params(job[0])
             return (*job, 0, float(scorer.score(R[None], t[None])[0]))
 
-        top = max(1, options.photo_hypotheses)
+        top = max(1, options.photo_hypotheses) if v <= options.photo_search_max_views else 0
         searched = _run_all(lambda j: again(j[1]) if j[0] < top else measured(j[1]), list(enumerate(ranked)), options.workers)
         photo_moves = sum(x[4] for x in searched)
         ranked, photos = [x[:4] for x in searched], [x[5] for x in searched]

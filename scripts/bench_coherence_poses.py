@@ -117,7 +117,9 @@ def summarise(errors: dict[str, list[float]]) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--set", action="append", required=True, metavar="NAME=ROOT", help="a named R2N2-layout data root (repeatable)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=ROOT", help="a named R2N2-layout data root (repeatable)")
+    ap.add_argument("--merge", nargs="+", metavar="JSON", help="instead of measuring: put the sets of these earlier runs' JSONs (one machine, one setting) into --out-json and --out-png")
+    ap.add_argument("--baseline-json", help="with --out-png: also draw this run's median rotations (e.g. a --no-photo run of the same sets) as the baseline")
     ap.add_argument("--views", type=int, nargs="+", default=[2, 4, 8])
     ap.add_argument("--subset", default="all", help="split to read (train/val/test) or 'all' (no model is trained on these sets; default: %(default)s)")
     ap.add_argument("--objects-per-category", type=int, default=None)
@@ -138,6 +140,10 @@ def main() -> int:
     ap.add_argument("--out-png", default=None)
     args = ap.parse_args()
 
+    if args.merge:
+        return merge(args)
+    if not args.set:
+        ap.error("give --set NAME=ROOT (or --merge JSON...)")
     if args.threads:
         torch.set_num_threads(args.threads)
     over = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.opt)}
@@ -166,7 +172,29 @@ def main() -> int:
     write_json(Path(args.out_json), summary)
     print_table(summary)
     if args.out_png:
-        plot(summary, Path(args.out_png))
+        plot(summary, Path(args.out_png), _read_json(args.baseline_json))
+    print(f"wrote {args.out_json}{', ' + args.out_png if args.out_png else ''}")
+    return 0
+
+
+def _read_json(path: str | None) -> dict | None:
+    return json.loads(Path(path).read_text()) if path else None
+
+
+def merge(args) -> int:
+    """``--merge``: the sets of several runs (each set measured in one of them) in one summary, with each run's machine and load."""
+    runs = [json.loads(Path(p).read_text()) for p in args.merge]
+    summary = {k: v for k, v in runs[0].items() if k not in ("sets", "load_before", "load_after", "seconds")}
+    summary["sets"], summary["runs"] = {}, []
+    for path, run in zip(args.merge, runs):
+        if run.get("options") != summary.get("options") or run.get("features") != summary.get("features") or run.get("photo", True) != summary.get("photo", True):
+            raise SystemExit(f"{path}: measured with other options than {args.merge[0]}: not merged")
+        summary["sets"].update(run["sets"])
+        summary["runs"].append({"sets": list(run["sets"]), "load_before": run.get("load_before"), "load_after": run.get("load_after"), "seconds": run.get("seconds")})
+    write_json(Path(args.out_json), summary)
+    print_table(summary)
+    if args.out_png:
+        plot(summary, Path(args.out_png), _read_json(args.baseline_json))
     print(f"wrote {args.out_json}{', ' + args.out_png if args.out_png else ''}")
     return 0
 
@@ -381,7 +409,7 @@ def print_table(summary: dict) -> None:
             )
 
 
-def plot(summary: dict, path: Path) -> None:
+def plot(summary: dict, path: Path, baseline: dict | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -392,7 +420,11 @@ def plot(summary: dict, path: Path) -> None:
     views = summary["views"]
     for ax, (name, st) in zip(axes[0], sets):
         per = st["per_view_count"]
-        ax.plot(views, [per[str(n)]["coherence"].get("median_rotation_deg") for n in views], marker="o", label="coherence")
+        label = "coherence" + (" + photo-consistency" if summary.get("photo", False) else "")
+        ax.plot(views, [per[str(n)]["coherence"].get("median_rotation_deg") for n in views], marker="o", label=label)
+        base = (baseline or {}).get("sets", {}).get(name)
+        if base:
+            ax.plot(views, [base["per_view_count"][str(n)]["coherence"].get("median_rotation_deg") for n in views], marker="x", color="grey", label="silhouettes and SIFT pairs only")
         ax.plot(views, [per[str(n)]["coherence"].get("median_rotation_mod_half_turn_deg") for n in views], marker="o", ls=":", label="coherence, mod half turn")
         if "shape_prior" in per[str(views[0])]:
             ax.plot(views, [per[str(n)]["shape_prior"].get("median_rotation_deg") for n in views], marker="s", label="shape prior")

@@ -32,3 +32,32 @@ def test_bench_train_variants_step_alike(load_script):
 
     keep_freed_memory(False)
     assert abs(losses["fp32_keep"] - losses["fp32"]) < 1e-6 and abs(losses["fp32_keep_split2"] - losses["fp32"]) < 1e-4, losses
+
+
+def test_bench_coherence_poses_merges_runs_of_one_setting_and_refuses_others(load_script, tmp_path, monkeypatch):
+    """``--merge``: each set measured in its own run, one summary (and plot against a baseline run); a run with other options is refused."""
+    import json
+    import sys
+
+    import pytest
+
+    bench = load_script("bench_coherence_poses")
+    coh = {"median_rotation_deg": 10.0, "median_rotation_mod_half_turn_deg": 5.0, "within_10deg": 0.5, "median_center_pct": 9.0}
+    per = {str(n): {"coherence": coh, "seconds_per_object": 0.1 * n, "feature_seconds_per_object": 0.1, "cpu_seconds_per_object": 0.2 * n} for n in (2, 4, 8)}
+    runs = []
+    for name in ("categories", "heldout"):
+        run = {"gauge": "first view", "views": [2, 4, 8], "features": True, "photo": True, "options": {"photo_weight": 0.2}, "load_before": [1.0], "seconds": 3.0,
+               "sets": {name: {"objects": 2, "per_view_count": per}}}
+        runs.append(tmp_path / f"{name}.json")
+        runs[-1].write_text(json.dumps(run))
+    base = tmp_path / "base.json"
+    base.write_text(json.dumps({**run, "photo": False, "sets": {"heldout": {"objects": 2, "per_view_count": per}}}))
+    out = tmp_path / "merged.json"
+    monkeypatch.setattr(sys, "argv", ["bench", "--merge", *map(str, runs), "--out-json", str(out), "--out-png", str(tmp_path / "m.png"), "--baseline-json", str(base)])
+    assert bench.main() == 0
+    merged = json.loads(out.read_text())
+    assert list(merged["sets"]) == ["categories", "heldout"] and [r["sets"] for r in merged["runs"]] == [["categories"], ["heldout"]]
+    assert (tmp_path / "m.png").stat().st_size > 0
+    monkeypatch.setattr(sys, "argv", ["bench", "--merge", str(runs[0]), str(base), "--out-json", str(out)])
+    with pytest.raises(SystemExit, match="other options"):
+        bench.main()

@@ -18,7 +18,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--method", default="colmap", choices=["colmap", "shape", "coherence", "auto"],
                    help="colmap: structure from motion; shape: align each view's silhouette to the uncalibrated reconstruction (object frame, "
-                   "needs masks); coherence: pose the views against each other's silhouettes (+ SIFT pairs), no category prior, "
+                   "needs masks); coherence: pose the views against each other's silhouettes (+ SIFT pairs and the colours' photo-consistency), no category prior, "
                    "object-centred captures, a frame of their own (+Y up, the object centred, view 0 at azimuth 0); auto: COLMAP "
                    "(if it registers >= 3 views and passes its check, merged with the shape prior for the views it dropped), "
                    "shape or coherence, whichever explains the images best (the check in report.json) (default: %(default)s)")
