@@ -1161,7 +1161,7 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
         ranked.append(best_b)
     ranked.sort(key=lambda x: -(float(x[1].mean()) + x[3]))
     photos = [float("nan")] * len(ranked)
-    photo_moves = 0
+    views_moved = 0
 
     # 3b. with the images: the best hypotheses searched again with their photo-consistency, all ranked by it
     if images is not None and options.photo_weight > 0 and v >= 2:
@@ -1182,7 +1182,7 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
 
         scorer = photo_scorer(ranked[0][0])  # one grid for all: around the best hypothesis's hull
 
-        def again(job: tuple[Tensor, Tensor, str, float]) -> tuple[Tensor, Tensor, str, float, int]:
+        def again(job: tuple[Tensor, Tensor, str, float]) -> tuple[Tensor, Tensor, str, float, int, float]:
             st = new_state(job[0])
             moved = _photo_search(st, scorer, options)
             p = st.params.clone()
@@ -1202,7 +1202,7 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
 
         top = max(1, options.photo_hypotheses) if v <= options.photo_search_max_views else 0
         searched = _run_all(lambda j: again(j[1]) if j[0] < top else measured(j[1]), list(enumerate(ranked)), options.workers)
-        photo_moves = sum(x[4] for x in searched)
+        views_moved = sum(x[4] for x in searched)  # over the hypotheses searched
         ranked, photos = [x[:4] for x in searched], [x[5] for x in searched]
         key = [float(x[1].mean()) + x[3] - float(_photo_term(torch.tensor(ph), options.photo_weight)) for x, ph in zip(ranked, photos)]
         order = sorted(range(len(ranked)), key=lambda i: -key[i])
@@ -1223,7 +1223,7 @@ def _estimate(masks: Tensor, K: Tensor | None, options: CoherencePoseOptions, na
     report.update(
         coarse_scores=[s for s, _, _ in found],
         feature_pairs=[{"views": [p.i, p.j], "inliers": p.inliers} for p in pairs],
-        photo={"weight": options.photo_weight if images is not None else 0.0, "moves": photo_moves, "scores": [None if math.isnan(x) else x for x in photos]},
+        photo={"weight": options.photo_weight if images is not None else 0.0, "views_moved": views_moved, "scores": [None if math.isnan(x) else x for x in photos]},
         frame={"scale": scale, "hull_center_in_search_frame": center.tolist(), "hull_diagonal": options.hull_diagonal, "yaw_deg": math.degrees(turn)},
         seconds=time.perf_counter() - t0,
     )

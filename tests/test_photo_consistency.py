@@ -83,7 +83,7 @@ def test_a_box_of_one_colour_cannot_tell_and_moves_nothing(box):
     grey, _ = render_box(cams, torch.full((6, 3), 0.6))
     assert math.isnan(photo_consistency(grey, masks, cams))
     res = estimate_coherence_poses(masks, cams.K, r2n2_coherence_options(), images=grey)
-    assert res.report["photo"]["moves"] == 0 and all(s is None for s in res.report["photo"]["scores"])
+    assert res.report["photo"]["views_moved"] == 0 and all(s is None for s in res.report["photo"]["scores"])
 
 
 def test_the_colours_tell_the_half_turn_the_silhouettes_cannot(box):
