@@ -119,7 +119,7 @@ class PhotoScorer:
         import cv2
 
         self.footprint = footprint.clamp_min(1.0)
-        radius = int(round(float(self.options.blur_voxels * self.footprint.mean()) / 2))
+        radius = round(float(self.options.blur_voxels * self.footprint.mean()) / 2)
         # the colours blurred inside the silhouette only (a normalised box filter: the background
         # does not bleed in), and the silhouette eroded by the blur's reach plus a pixel: nearer
         # the outline a view sees the surface at a grazing angle, or beside it
@@ -172,7 +172,7 @@ class PhotoScorer:
         uv_s, z_s, in_s = uv[bi, :, ni], z[bi, :, ni], in_image[bi, :, ni]  # (M, V, 2), (M, V), (M, V)
         # z-buffer per (camera set, view), cells of a voxel's footprint
         cell = self.footprint.view(1, v)
-        nx, ny = int(math.ceil(self.w / float(self.footprint.min()))), int(math.ceil(self.h / float(self.footprint.min())))
+        nx, ny = math.ceil(self.w / float(self.footprint.min())), math.ceil(self.h / float(self.footprint.min()))
         ix = (uv_s[..., 0] / cell).floor().long().clamp(0, nx - 1)
         iy = (uv_s[..., 1] / cell).floor().long().clamp(0, ny - 1)
         idx = ((bi[:, None] * v + torch.arange(v)[None]) * (nx * ny) + iy * nx + ix).view(-1)

@@ -16,7 +16,17 @@ from p2v.cpu import keep_freed_memory
 from p2v.errors import P2VError
 from p2v.models.inference import bf16_supported, to_channels_last
 from p2v.train.config import Stage, TrainConfig
-from p2v.train.data import SampleSeeded, _epoch_seed, make_dataset, make_loader, seed_everything, to_device, draw_views, views_generator, yaw_augment
+from p2v.train.data import (
+    SampleSeeded,
+    _epoch_seed,
+    draw_views,
+    make_dataset,
+    make_loader,
+    seed_everything,
+    to_device,
+    views_generator,
+    yaw_augment,
+)
 from p2v.train.distributed import (
     Ranks,
     all_reduce_sum,
