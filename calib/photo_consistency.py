@@ -38,7 +38,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from calib.cameras import Cameras, pixel_to_grid_sample_coords
+from calib.cameras import Cameras, pixel_to_grid_sample_coords, project_points
+from p2v.grid import GridPlacement
 
 
 @dataclass
@@ -107,9 +108,8 @@ class PhotoScorer:
         o = self.options
         r = o.resolution
         self.step = o.extent / r
-        coord = (torch.arange(r, dtype=torch.float32) + 0.5) * self.step - o.extent / 2
-        g = torch.stack(torch.meshgrid(coord, coord, coord, indexing="ij"), dim=-1) + torch.tensor(o.center, dtype=torch.float32)
-        self.points = g.reshape(-1, 3)  # (N, 3) voxel centres, [x, y, z] order
+        corner = tuple(c - o.extent / 2 for c in o.center)
+        self.points = GridPlacement(r, corner, o.extent).centers().reshape(-1, 3)  # (N, 3) voxel centres, [x, y, z] order
         self.footprint: Tensor | None = None
         self.chroma: Tensor | None = None
         if footprint_px is not None:
@@ -150,10 +150,7 @@ class PhotoScorer:
             centers = -(R[0].transpose(-1, -2) @ t[0][..., None])[..., 0]
             dist = (centers - torch.tensor(o.center)).norm(dim=-1).clamp_min(1e-6)
             self._prepare(self.step * self.K[:, 0, 0] / dist)
-        cam = torch.einsum("bvij,nj->bvni", R, self.points) + t[:, :, None]  # (B, V, N, 3)
-        z = cam[..., 2]
-        xy = cam[..., :2] / torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z)[..., None]
-        uv = torch.einsum("bvnj,vij->bvni", xy, self.K[:, :2, :2]) + self.K[:, :2, 2][None, :, None]
+        uv, z = project_points(self.points, self.K, R, t)  # (B, V, N, 2), (B, V, N): the points broadcast over sets and views
         in_image = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < self.w) & (uv[..., 1] >= 0) & (uv[..., 1] < self.h)
         coords = pixel_to_grid_sample_coords(uv, self.w, self.h).transpose(0, 1).reshape(v, 1, -1, 2)  # (V, 1, B·N, 2)
         inside = F.grid_sample(self.masks, coords, mode="bilinear", padding_mode="zeros", align_corners=False)  # (V, 1, 1, B·N)
